@@ -1,0 +1,3 @@
+from equimanip.cli import main
+
+raise SystemExit(main())
