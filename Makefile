@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -x -p no:cacheprovider tests
+	$(BIN)/python -m pytest -p no:cacheprovider -n 2 tests
 
 demo: $(STAMP)
 	$(BIN)/equimanip check

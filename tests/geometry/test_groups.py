@@ -38,8 +38,12 @@ def test_rotation_conversions_round_trip(seed):
 
 def test_rotations_are_proper_and_uniform_enough():
     r = random_rotation_matrix(4000, generator=_gen(0))
-    close(r.transpose(-1, -2) @ r, torch.eye(3, dtype=torch.float64).expand(4000, 3, 3),
-          atol=1e-12, rtol=0)
+    close(
+        r.transpose(-1, -2) @ r,
+        torch.eye(3, dtype=torch.float64).expand(4000, 3, 3),
+        atol=1e-12,
+        rtol=0,
+    )
     close(torch.linalg.det(r), torch.ones(4000, dtype=torch.float64))
     # Haar measure: E[R] = 0, and the rotation angle has density (1 - cos θ)/π, mean π/2 + 2/π
     assert r.mean(0).abs().max() < 0.05
@@ -51,8 +55,12 @@ def test_axis_angle_small_and_pi():
     v = torch.tensor([[1e-9, 0, 0], [0, 0, torch.pi - 1e-7], [0.3, -0.2, 0.1]], dtype=torch.float64)
     r = axis_angle_to_matrix(v)
     close(axis_angle_to_matrix(matrix_to_axis_angle(r)), r, atol=1e-9, rtol=0)
-    close(geodesic_angle(torch.eye(3, dtype=torch.float64).expand(3, 3, 3), r), v.norm(dim=-1),
-          atol=1e-9, rtol=0)
+    close(
+        geodesic_angle(torch.eye(3, dtype=torch.float64).expand(3, 3, 3), r),
+        v.norm(dim=-1),
+        atol=1e-9,
+        rtol=0,
+    )
 
 
 @settings(max_examples=30, deadline=None)
@@ -78,13 +86,25 @@ def test_actions_are_consistent(g, seed):
     close(moved[:, :3, 3], g.apply_points(pose[:, :3, 3]))
     close(moved[:, :3, :3], g.rotation @ pose[:, :3, :3])
     # action and agent_pos layouts agree with the pose action
-    action = torch.cat([pose[:, :3, 3], matrix_to_rotation_6d(pose[:, :3, :3]),
-                        torch.ones(4, 1, dtype=torch.float64)], -1)
+    action = torch.cat(
+        [
+            pose[:, :3, 3],
+            matrix_to_rotation_6d(pose[:, :3, :3]),
+            torch.ones(4, 1, dtype=torch.float64),
+        ],
+        -1,
+    )
     ga = g.apply_action(action)
     close(ga[:, :3], moved[:, :3, 3])
     close(rotation_6d_to_matrix(ga[:, 3:9]), moved[:, :3, :3])
-    agent = torch.cat([pose[:, :3, 3], pose[:, :3, :3].reshape(4, 9),
-                       torch.full((4, 1), 0.3, dtype=torch.float64)], -1)
+    agent = torch.cat(
+        [
+            pose[:, :3, 3],
+            pose[:, :3, :3].reshape(4, 9),
+            torch.full((4, 1), 0.3, dtype=torch.float64),
+        ],
+        -1,
+    )
     gq = g.apply_agent_pos(agent)
     close(gq[:, 3:12].reshape(4, 3, 3), moved[:, :3, :3])
     close(gq[:, 12], agent[:, 12])

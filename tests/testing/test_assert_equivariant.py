@@ -38,8 +38,13 @@ def test_a_non_equivariant_function_fails():
     # a fixed "up" direction leaks the world frame
     up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
     with pytest.raises(AssertionError, match="not equivariant"):
-        assert_equivariant(lambda d: torch.cross(d, up.to(d.dtype).expand_as(d), dim=-1), _points(4),
-                           Direction(), Direction(), group="so3")
+        assert_equivariant(
+            lambda d: torch.cross(d, up.to(d.dtype).expand_as(d), dim=-1),
+            _points(4),
+            Direction(),
+            Direction(),
+            group="so3",
+        )
 
 
 def test_report_contains_both_dtypes_and_small_errors():

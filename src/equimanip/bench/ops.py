@@ -1,0 +1,222 @@
+"""`equimanip bench ops`: time the equivariant ops side by side, in one run.
+
+Rows (forward only, `torch.no_grad`, median of `repeats` after a warm-up):
+  - `so2_conv`: equimanip's SO2Convolution (lmax, mmax, c -> c) on n_points x k edges, including
+    the per-edge frame (rotation + Wigner-D) and its radial MLP;
+  - `e3nn_tp_unshared`: e3nn 0.6 `FullyConnectedTensorProduct(feat x Y(edge), feat)` with
+    `shared_weights=False` and per-edge weights from a radial MLP (as e3nn's point convolution),
+    over the same irreps (`c x 0e + c x 1o + ... + c x lmax`), in edge chunks to bound memory;
+  - `e3nn_tp_shared`: the same tensor product with shared weights and no radial MLP (cheaper
+    for e3nn). For both e3nn rows the edge harmonics and e3nn's input layout are precomputed
+    outside the timing (favourable to e3nn);
+  - SH evaluation, Wigner-D (equimanip and e3nn), kNN and FPS at the policies' sizes.
+Ratios: e3nn time / so2_conv time. The acceptance floor is a ratio >= 5 against the
+like-for-like e3nn row (`e3nn_tp_unshared`: both convolutions condition on the edge length).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["Args", "format_table", "main", "run"]
+
+
+@dataclass(kw_only=True)
+class Args:
+    """Options of `equimanip bench ops`."""
+
+    quick: bool = False
+    """small sizes (a smoke run of a few seconds)"""
+    json: bool = False
+    """print the results as one JSON object instead of a table"""
+    repeats: int = 5
+    """timed repetitions per row (the median is reported)"""
+    threads: int = 0
+    """torch intra-op threads (0: leave torch's default)"""
+    lmax: int = 3
+    mmax: int = 2
+    channels: int = 32
+    points: int = 1024
+    """destination points of the convolution (each with k edges)"""
+    k: int = 16
+    cloud: int = 2048
+    """point-cloud size for kNN and FPS (FPS samples cloud // 4)"""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("repeats", "channels", "points", "k", "cloud"):
+            v = getattr(self, name)
+            if v < 1:
+                raise ValueError(f"{name} must be >= 1, got {name}={v!r}")
+        if self.threads < 0:
+            raise ValueError(f"threads must be >= 0, got threads={self.threads!r}")
+        if not 0 <= self.mmax <= self.lmax:
+            raise ValueError(f"mmax must be in [0, lmax={self.lmax}], got mmax={self.mmax!r}")
+        if self.k > self.cloud:
+            raise ValueError(f"k must be <= cloud, got k={self.k}, cloud={self.cloud}")
+        if self.quick:
+            self.channels, self.points, self.k, self.cloud = 8, 64, 8, 256
+            self.repeats = min(self.repeats, 3)
+
+
+def _time_round_robin(fns: list[Callable[[], object]], repeats: list[int]) -> list[float]:
+    """Median wall time (ms) of each fn; the rounds interleave the fns, so that a shared
+    machine's changing load hits every row alike (the ratios stay meaningful)."""
+    for fn in fns:
+        fn()  # warm-up (e3nn compiles its code on first call)
+    times: list[list[float]] = [[] for _ in fns]
+    for r in range(max(repeats)):
+        for i, fn in enumerate(fns):
+            if r < repeats[i]:
+                t0 = time.perf_counter()
+                fn()
+                times[i].append(time.perf_counter() - t0)
+    return [1e3 * statistics.median(t) for t in times]
+
+
+def _machine() -> str:
+    return (
+        f"{platform.machine()} {platform.processor() or platform.system()}, "
+        f"{os.cpu_count()} CPU cores visible, torch {torch.__version__} "
+        f"({torch.get_num_threads()} threads), no GPU"
+    )
+
+
+def _e3nn_layout(x: torch.Tensor, lmax: int) -> torch.Tensor:
+    """(E, M, c) degree-major -> e3nn's (E, sum_l c (2l+1)), mul-major within each irrep."""
+    parts = [x[:, l * l : (l + 1) ** 2, :].transpose(1, 2).flatten(1) for l in range(lmax + 1)]
+    return torch.cat(parts, dim=1).contiguous()
+
+
+def run(args: Args) -> dict:
+    """Run every row; returns {"machine", "config", "rows": [{name, ms, size}], "ratios"}."""
+    threads_before = torch.get_num_threads()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        return _run(args)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _run(args: Args) -> dict:
+    from e3nn import o3
+
+    from ..geometry import random_rotation_matrix
+    from ..nn._points import farthest_point_sampling, knn
+    from ..nn._so2_conv import SO2Convolution, radial_mlp
+    from ..reps import spherical_harmonics, wigner_D
+
+    gen = torch.Generator().manual_seed(args.seed)
+    lmax, c, e = args.lmax, args.channels, args.points * args.k
+    m, n_rbf = (lmax + 1) ** 2, 16
+    x = torch.randn(e, m, c, generator=gen)
+    vec = torch.randn(e, 3, generator=gen)
+    rbf = torch.rand(e, n_rbf, generator=gen)
+    rows: list[dict] = []
+    fns: list[Callable[[], object]] = []
+    reps: list[int] = []
+
+    def add(name: str, fn: Callable[[], object], size: str, repeats: int = args.repeats) -> None:
+        rows.append({"name": name, "size": size})
+        fns.append(fn)
+        reps.append(repeats)
+
+    edges = f"{args.points}x{args.k} edges, lmax {lmax}, {c} ch"
+    with torch.no_grad():
+        conv = SO2Convolution(lmax, args.mmax, c, c, n_rbf)
+        add(f"so2_conv (mmax {args.mmax})", lambda: conv(x, vec, rbf), edges)
+        if args.mmax != lmax:
+            conv_full = SO2Convolution(lmax, lmax, c, c, n_rbf)
+            add(f"so2_conv (mmax {lmax})", lambda: conv_full(x, vec, rbf), edges)
+
+        irreps = o3.Irreps([(c, (l, (-1) ** l)) for l in range(lmax + 1)])
+        irreps_sh = o3.Irreps.spherical_harmonics(lmax)
+        x_e3nn = _e3nn_layout(x, lmax)
+        sh = o3.spherical_harmonics(irreps_sh, vec, normalize=True, normalization="component")
+
+        tp_u = o3.FullyConnectedTensorProduct(irreps, irreps_sh, irreps, shared_weights=False)
+        mlp = radial_mlp([n_rbf, 64, tp_u.weight_numel])
+        chunk = max(1, (1 << 25) // tp_u.weight_numel)  # ~128 MiB of weights per chunk
+
+        def e3nn_unshared() -> torch.Tensor:
+            outs = [
+                tp_u(x_e3nn[s : s + chunk], sh[s : s + chunk], mlp(rbf[s : s + chunk]))
+                for s in range(0, e, chunk)
+            ]
+            return torch.cat(outs)
+
+        add(
+            "e3nn_tp_unshared (+radial MLP)",
+            e3nn_unshared,
+            f"{edges}, {tp_u.weight_numel} weights/edge",
+        )
+        tp_s = o3.FullyConnectedTensorProduct(irreps, irreps_sh, irreps, shared_weights=True)
+        add("e3nn_tp_shared", lambda: tp_s(x_e3nn, sh), edges)
+
+        add("sh (equimanip)", lambda: spherical_harmonics(lmax, vec), f"{e} vectors")
+        add(
+            "sh (e3nn)",
+            lambda: o3.spherical_harmonics(irreps_sh, vec, True, "component"),
+            f"{e} vectors",
+        )
+        rot = random_rotation_matrix(e, generator=gen)
+        add("wigner_D (equimanip)", lambda: wigner_D(lmax, rot), f"{e} rotations")
+        add(
+            "wigner_D (e3nn)",
+            lambda: irreps_sh.D_from_matrix(rot),
+            f"{e} rotations",
+            repeats=min(args.repeats, 3),
+        )
+        cloud = torch.randn(1, args.cloud, 3, generator=gen)
+        add("knn", lambda: knn(cloud, cloud, args.k), f"{args.cloud} -> {args.cloud}, k {args.k}")
+        add(
+            "fps",
+            lambda: farthest_point_sampling(cloud, args.cloud // 4),
+            f"{args.cloud} -> {args.cloud // 4}",
+        )
+        for row, ms in zip(rows, _time_round_robin(fns, reps)):
+            row["ms"] = ms
+    ms = {r["name"]: r["ms"] for r in rows}
+    t_so2 = ms[f"so2_conv (mmax {args.mmax})"]
+    t_u, t_s = ms["e3nn_tp_unshared (+radial MLP)"], ms["e3nn_tp_shared"]
+
+    return {
+        "machine": _machine(),
+        "config": {
+            "lmax": lmax,
+            "mmax": args.mmax,
+            "channels": c,
+            "points": args.points,
+            "k": args.k,
+            "cloud": args.cloud,
+            "repeats": args.repeats,
+        },
+        "rows": rows,
+        "ratios": {
+            "e3nn_tp_unshared / so2_conv": t_u / t_so2,
+            "e3nn_tp_shared / so2_conv": t_s / t_so2,
+        },
+    }
+
+
+def format_table(res: dict) -> str:
+    """The human-readable table of a `run` result."""
+    lines = [f"equimanip bench ops  ({res['machine']})", f"{'op':<32} {'median ms':>10}  size"]
+    lines += [f"{r['name']:<32} {r['ms']:>10.2f}  {r['size']}" for r in res["rows"]]
+    lines += [f"ratio {name}: {v:.1f}x" for name, v in res["ratios"].items()]
+    return "\n".join(lines)
+
+
+def main(args: Args) -> int:
+    res = run(args)
+    print(json.dumps(res, indent=2) if args.json else format_table(res))
+    return 0

@@ -1,0 +1,155 @@
+"""`equimanip render`: a GIF of a scripted-expert rollout, for people who would rather look.
+
+The frames come from one of the scene's cameras (default ``front``; the scene cameras move with
+the scene, so in ``se3`` / ``sim3`` the view is that of the canonical scene, while gravity and
+the table are where g put them), rendered through ``mujoco.Renderer`` (needs GL: MUJOCO_GL=egl).
+One frame per control step (10 Hz), played back at ``fps``; the instruction, step and success
+flag are written in the top-left corner.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Args", "main", "rollout_frames", "save_gif"]
+
+
+@dataclass(kw_only=True)
+class Args:
+    """Render an expert rollout to a GIF."""
+
+    task: str  # task name (see equimanip.envs.TASKS)
+    setting: str = "canonical"  # canonical | se3 | sim3
+    seed: int = 0  # episode seed
+    out: Path = Path("rollout.gif")  # output *.gif
+    camera: str = "front"  # a camera of the model: front | left | right | wrist
+    width: int = 256  # frame width (pixels)
+    height: int = 256  # frame height (pixels)
+    fps: float = 10.0  # playback rate (the control rate is 10 Hz)
+    max_steps: int | None = None  # stop after this many control steps (default: the task's)
+    noise: float = 0.0  # expert waypoint noise (canonical metres)
+    caption: bool = True  # write instruction / step / success on the frames
+    policy: Path | None = None  # a policy run directory (not supported yet)
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        if self.out.suffix.lower() != ".gif":
+            raise ValueError(f"out must end in .gif, got {str(self.out)!r}")
+        if self.width < 16 or self.height < 16:
+            raise ValueError(f"width and height must be >= 16, got {self.width=}, {self.height=}")
+        if self.fps <= 0:
+            raise ValueError(f"fps must be > 0, got {self.fps=}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}")
+        if self.noise < 0:
+            raise ValueError(f"noise must be >= 0, got {self.noise=}")
+        if self.policy is not None:
+            raise ValueError(
+                f"policy={str(self.policy)!r}: rendering a policy rollout is not supported yet; "
+                "render the expert (no policy)"
+            )
+
+
+def _caption(frame: np.ndarray, lines: list[str]) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(frame)
+    draw = ImageDraw.Draw(img)
+    y = 2
+    for line in lines:
+        draw.text((4, y), line, fill=(0, 0, 0))
+        draw.text((3, y - 1), line, fill=(255, 255, 255))
+        y += 11
+    return np.asarray(img)
+
+
+def rollout_frames(
+    env,
+    seed: int,
+    *,
+    camera: str = "front",
+    width: int = 256,
+    height: int = 256,
+    max_steps: int | None = None,
+    noise: float = 0.0,
+    caption: bool = True,
+) -> tuple[list[np.ndarray], bool]:
+    """Roll out the expert from ``env.reset(seed=seed)``; frames (h, w, 3) uint8 and success.
+
+    The first frame shows the state after reset, then one frame after each control step.
+    """
+    u = env.unwrapped
+    if camera not in u.camera_names:
+        raise ValueError(f"camera must be one of {u.camera_names}, got {camera!r}")
+    obs, _ = env.reset(seed=seed)
+    expert = u.expert(noise=noise, seed=seed)
+    limit = max_steps or u.max_steps
+
+    def frame(t: int) -> np.ndarray:
+        f = u.render(camera=camera, width=width, height=height)
+        if caption:
+            ok = "  success" if u.is_success() else ""
+            f = _caption(f, [u.instruction, f"{u.task.name} / {u.setting}  step {t}{ok}"])
+        return f
+
+    frames = [frame(0)]
+    for t in range(1, limit + 1):
+        obs, _, terminated, truncated, _ = env.step(expert.act(obs))
+        frames.append(frame(t))
+        if terminated or truncated or expert.done:
+            break
+    return frames, u.is_success()
+
+
+def save_gif(frames: list[np.ndarray], out: Path, fps: float = 10.0) -> Path:
+    """Write frames (h, w, 3) uint8 as a looping GIF (temporary file, then rename)."""
+    from PIL import Image
+
+    if not frames:
+        raise ValueError("frames is empty")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    imgs = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+    imgs[0].save(
+        tmp,
+        format="GIF",
+        save_all=True,
+        append_images=imgs[1:],
+        duration=int(round(1000.0 / fps)),
+        loop=0,
+        optimize=False,
+    )
+    tmp.replace(out)
+    return out
+
+
+def main(args: Args) -> int:
+    """Write the GIF; returns 0 (the expert's success is printed)."""
+    from . import make
+
+    env = make(args.task, setting=args.setting, seed=args.seed, obs_mode="state")
+    try:
+        frames, ok = rollout_frames(
+            env,
+            args.seed,
+            camera=args.camera,
+            width=args.width,
+            height=args.height,
+            max_steps=args.max_steps,
+            noise=args.noise,
+            caption=args.caption,
+        )
+    finally:
+        env.close()
+    save_gif(frames, args.out, args.fps)
+    print(
+        f"render: {len(frames)} frames of {args.task}/{args.setting} seed {args.seed} "
+        f"({'success' if ok else 'no success'}) -> {str(args.out)!r}",
+        file=sys.stderr,
+    )
+    return 0

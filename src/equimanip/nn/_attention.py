@@ -1,0 +1,188 @@
+"""EquiformerV2-style equivariant graph attention over kNN edges, from source to destination points.
+
+One block: destination point i attends to its k nearest source points j.
+  message_ij = SO2Conv(norm(src)_j  (+ Linear(norm(dst)_i, l = 0) on l = 0), rbf(|x_j - x_i|))
+  value_ij   = SO2Conv(NormGate(message_ij)),   logits_ij = per-head dot of invariant (m = 0)
+  outputs of the first convolution; softmax over the k neighbours, per head
+  out_i      = dst_i + Linear(sum_j a_ij value_ij)
+  out_i      = out_i + Linear(SeparableS2Activation(Linear(norm(out_i))))
+Source and destination sets may differ (point -> point with the same set, or point -> query).
+Points (b, n, 3) share one frame; features (b, n, (lmax+1)**2, c) are in that frame's SH basis.
+Equivariant under SE(3): edges use only distances and edge vectors, all gates are invariant.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from ..reps import SHLayout
+from ._activation import NormGate, SeparableS2Activation
+from ._linear import EquivariantLinear, _check_pos_int
+from ._norm import EquivariantRMSNorm
+from ._points import _check_xyz, gather_points, knn
+from ._pool import check_sh_feature
+from ._so2_conv import SO2Convolution, edge_frame
+
+__all__ = ["GaussianRBF", "GraphAttentionBlock"]
+
+
+class GaussianRBF(nn.Module):
+    """Gaussian radial basis of distances: `(...,) -> (..., n)`, centres evenly on [0, r_max]."""
+
+    def __init__(self, n: int = 16, r_max: float = 1.0) -> None:
+        super().__init__()
+        _check_pos_int("n", n)
+        if not r_max > 0:
+            raise ValueError(f"r_max must be > 0, got r_max={r_max!r}")
+        self.n, self.r_max = n, float(r_max)
+        self.register_buffer("centers", torch.linspace(0.0, r_max, n), persistent=False)
+        self.width = r_max / max(n - 1, 1)
+
+    def extra_repr(self) -> str:
+        return f"n={self.n}, r_max={self.r_max}"
+
+    def forward(self, r: Tensor) -> Tensor:
+        return torch.exp(-0.5 * ((r.unsqueeze(-1) - self.centers) / self.width) ** 2)
+
+
+class GraphAttentionBlock(nn.Module):
+    """Equivariant multi-head graph attention (EquiformerV2 style) + feed-forward, pre-norm.
+
+    Args:
+        lmax, mmax: SH degree of all features and the largest |m| of the SO(2) convolutions.
+        c_src, c_dst, c_out: channels of source, destination and output features
+            (c_dst, c_out default to c_src; c_dst != c_out adds a linear skip).
+        heads: attention heads; the hidden width `c_hidden` (default c_out) splits over them.
+        k: neighbours per destination point; n_rbf, r_max: Gaussian basis of edge lengths
+            (metres; lengths beyond r_max still work, their basis values decay to zero).
+        alpha_channels: invariant channels per head behind each attention logit.
+        c_ffn: feed-forward width (default 2 c_out).
+        ffn_activation: "separable_s2" (EquiformerV2; equivariant up to its grid's aliasing,
+            resolution `s2_resolution`, default chosen from lmax) or "gate" (NormGate; exact).
+
+    forward(xyz_src (b, n, 3), feat_src (b, n, M, c_src), xyz_dst (b, q, 3),
+            feat_dst (b, q, M, c_dst), idx (b, q, k) optional kNN of dst among src)
+        -> (b, q, M, c_out).
+    """
+
+    def __init__(
+        self,
+        lmax: int = 3,
+        mmax: int = 2,
+        c_src: int = 32,
+        c_dst: int | None = None,
+        c_out: int | None = None,
+        *,
+        heads: int = 4,
+        c_hidden: int | None = None,
+        k: int = 16,
+        n_rbf: int = 16,
+        r_max: float = 1.0,
+        alpha_channels: int = 8,
+        c_ffn: int | None = None,
+        ffn_activation: str = "separable_s2",
+        s2_resolution: tuple[int, int] | None = None,
+    ) -> None:
+        super().__init__()
+        c_dst = c_src if c_dst is None else c_dst
+        c_out = c_src if c_out is None else c_out
+        c_hidden = c_out if c_hidden is None else c_hidden
+        c_ffn = 2 * c_out if c_ffn is None else c_ffn
+        for name, v in (
+            ("c_src", c_src),
+            ("c_dst", c_dst),
+            ("c_out", c_out),
+            ("heads", heads),
+            ("c_hidden", c_hidden),
+            ("k", k),
+            ("alpha_channels", alpha_channels),
+            ("c_ffn", c_ffn),
+        ):
+            _check_pos_int(name, v)
+        if lmax < 1:
+            raise ValueError(f"lmax must be >= 1, got lmax={lmax!r}")
+        if ffn_activation not in ("separable_s2", "gate"):
+            raise ValueError(
+                f"ffn_activation must be 'separable_s2' or 'gate', got {ffn_activation=!r}"
+            )
+        if c_hidden % heads:
+            raise ValueError(f"c_hidden must be divisible by heads, got {c_hidden=}, {heads=}")
+        self.lmax, self.mmax, self.k, self.heads = lmax, mmax, k, heads
+        self.c_src, self.c_dst, self.c_out, self.c_hidden = c_src, c_dst, c_out, c_hidden
+        self.alpha_channels = alpha_channels
+        self.rep_in = (SHLayout(lmax, c_src), SHLayout(lmax, c_dst))
+        self.rep_out = SHLayout(lmax, c_out)
+
+        self.norm_src = EquivariantRMSNorm(lmax, c_src)
+        self.norm_dst = EquivariantRMSNorm(lmax, c_dst)
+        self.dst_to_msg = nn.Linear(c_dst, c_src)  # destination invariants into the message l = 0
+        self.rbf = GaussianRBF(n_rbf, r_max)
+        self.conv1 = SO2Convolution(
+            lmax, mmax, c_src, c_hidden, n_rbf, extra_m0_out=heads * alpha_channels
+        )
+        self.gate = NormGate(lmax, c_hidden)
+        self.conv2 = SO2Convolution(lmax, mmax, c_hidden, c_hidden, n_rbf)
+        self.alpha_norm = nn.LayerNorm(alpha_channels)
+        self.alpha_act = nn.LeakyReLU(0.2)
+        dot = torch.randn(heads, alpha_channels) / math.sqrt(alpha_channels)
+        self.alpha_dot = nn.Parameter(dot)  # (H, A) per-head logit direction
+        self.proj = EquivariantLinear(lmax, c_hidden, c_out)
+        self.skip = None if c_dst == c_out else EquivariantLinear(lmax, c_dst, c_out, bias=False)
+
+        self.norm_ffn = EquivariantRMSNorm(lmax, c_out)
+        self.ffn_in = EquivariantLinear(lmax, c_out, c_ffn)
+        self.ffn_act = (
+            SeparableS2Activation(lmax, c_ffn, resolution=s2_resolution)
+            if ffn_activation == "separable_s2"
+            else NormGate(lmax, c_ffn)
+        )
+        self.ffn_out = EquivariantLinear(lmax, c_ffn, c_out)
+
+    def extra_repr(self) -> str:
+        return (
+            f"lmax={self.lmax}, mmax={self.mmax}, c_src={self.c_src}, c_dst={self.c_dst}, "
+            f"c_out={self.c_out}, heads={self.heads}, k={self.k}"
+        )
+
+    def forward(
+        self,
+        xyz_src: Tensor,
+        feat_src: Tensor,
+        xyz_dst: Tensor,
+        feat_dst: Tensor,
+        idx: Tensor | None = None,
+    ) -> Tensor:
+        _check_xyz("xyz_src", xyz_src)
+        _check_xyz("xyz_dst", xyz_dst)
+        check_sh_feature("feat_src", feat_src, self.lmax, tuple(xyz_src.shape[:2]))
+        check_sh_feature("feat_dst", feat_dst, self.lmax, tuple(xyz_dst.shape[:2]))
+        for name, f, c in (("feat_src", feat_src, self.c_src), ("feat_dst", feat_dst, self.c_dst)):
+            if f.shape[-1] != c:
+                raise ValueError(f"{name} must have {c} channels, got shape {tuple(f.shape)}")
+        b, q = xyz_dst.shape[:2]
+        if idx is None:
+            idx, _ = knn(xyz_dst, xyz_src, self.k)  # (b, q, k)
+        elif tuple(idx.shape) != (b, q, self.k):
+            raise ValueError(f"idx must have shape {(b, q, self.k)}, got {tuple(idx.shape)}")
+        edge_vec = gather_points(xyz_src, idx) - xyz_dst.unsqueeze(2)  # (b, q, k, 3) dst -> src
+        edge_feat = self.rbf(edge_vec.norm(dim=-1)).to(feat_src.dtype)  # (b, q, k, n_rbf)
+        frame = edge_frame(self.lmax, edge_vec)  # one Wigner-D per edge, shared by both convs
+
+        hs, hd = self.norm_src(feat_src), self.norm_dst(feat_dst)
+        msg = gather_points(hs, idx)  # (b, q, k, M, c_src)
+        msg0 = msg[..., :1, :] + self.dst_to_msg(hd[..., :1, :]).unsqueeze(2)
+        msg = torch.cat([msg0, msg[..., 1:, :]], dim=-2)
+
+        hidden, alpha = self.conv1(msg, edge_vec, edge_feat, frame)  # alpha: (b, q, k, H * A)
+        value = self.conv2(self.gate(hidden), edge_vec, edge_feat, frame)  # (b, q, k, M, C)
+        alpha = self.alpha_act(self.alpha_norm(alpha.unflatten(-1, (self.heads, -1))))
+        logits = (alpha * self.alpha_dot).sum(-1)  # (b, q, k, H)
+        attn = torch.softmax(logits, dim=2)
+        value = value.unflatten(-1, (self.heads, -1))  # (b, q, k, M, H, C/H)
+        agg = torch.einsum("bqkh,bqkmhc->bqmhc", attn, value).flatten(-2)  # (b, q, M, C)
+
+        x = (feat_dst if self.skip is None else self.skip(feat_dst)) + self.proj(agg)
+        return x + self.ffn_out(self.ffn_act(self.ffn_in(self.norm_ffn(x))))

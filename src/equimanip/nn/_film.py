@@ -1,0 +1,129 @@
+"""FiLM conditioning of SH features: iFiLM (EquAct) and EFiLM (E3Flow).
+
+Both multiply every degree-l block by an invariant per-(l, c) scale and shift only l = 0, so
+they are exactly equivariant when the condition is invariant (or enters through invariants).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from ..reps import SHLayout, degree_of_row
+from ._linear import _check_pos_int, check_sh_features
+from ._points import check_finite
+
+
+def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
+    mlp = nn.Sequential(nn.Linear(d_in, hidden), nn.SiLU(), nn.Linear(hidden, d_out))
+    nn.init.zeros_(mlp[-1].weight)  # starts as the identity modulation
+    nn.init.zeros_(mlp[-1].bias)
+    return mlp
+
+
+def _check_cond(cond: Tensor, dim: int, name: str = "cond") -> None:
+    if not isinstance(cond, Tensor) or cond.ndim < 1 or cond.shape[-1] != dim:
+        shape = tuple(cond.shape) if isinstance(cond, Tensor) else type(cond).__name__
+        raise ValueError(f"{name} must have shape (..., {dim}), got {shape}")
+    if not torch.compiler.is_compiling():
+        check_finite(name, cond)
+
+
+class iFiLM(nn.Module):  # noqa: N801 - the paper's name
+    """Invariant FiLM: ``MLP(cond) -> (gamma, beta)`` for l = 0 and ``alpha_l`` for l > 0.
+
+    ``y_0 = (1 + gamma) * x_0 + beta``; ``y_l = (1 + alpha_l) * x_l`` (per channel).
+    x: ``(..., M, c)``; cond: ``(..., cond_dim)`` invariant (e.g. a language embedding) whose
+    leading dims broadcast against x's leading dims (unsqueeze a per-batch cond to ``(b, 1, d)``
+    for ``x (b, n, M, c)``). The MLP's last layer starts at zero (identity).
+    """
+
+    def __init__(self, lmax: int, channels: int, cond_dim: int, hidden: int | None = None) -> None:
+        super().__init__()
+        _check_pos_int("channels", channels)
+        _check_pos_int("cond_dim", cond_dim)
+        self.lmax, self.channels, self.cond_dim = lmax, channels, cond_dim
+        self.rep_in = self.rep_out = SHLayout(lmax, channels)
+        self.mlp = _mlp(cond_dim, hidden or max(cond_dim, channels), (lmax + 2) * channels)
+        # row -> index into (scale rows 0..lmax): row 0 uses gamma (index 0), degree l uses l
+        self.register_buffer("scale_row", degree_of_row(lmax), persistent=False)
+
+    def extra_repr(self) -> str:
+        return f"{self.rep_in}, cond_dim={self.cond_dim}"
+
+    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        check_sh_features(x, self.lmax, self.channels)
+        _check_cond(cond, self.cond_dim)
+        p = self.mlp(cond).unflatten(-1, (self.lmax + 2, self.channels))  # (..., lmax+2, c)
+        scale = 1.0 + p[..., : self.lmax + 1, :]  # gamma (l=0), alpha_1..alpha_lmax
+        beta = p[..., self.lmax + 1 :, :]  # (..., 1, c)
+        y = x * scale[..., self.scale_row, :]
+        return torch.cat([y[..., :1, :] + beta, y[..., 1:, :]], dim=-2)
+
+
+class EFiLM(nn.Module):
+    """E3Flow's equivariant FiLM: scale per (l, c) from invariants, shift on l = 0 only.
+
+    ``y_l = (1 + s_l) * x_l``, ``y_0 += b``, ``(s, b) = MLP(invariants)``; invariants are the
+    scalar condition ``cond (..., cond_dim)`` and, when ``cond_lmax`` is given, the l = 0 values
+    and per-degree norms ``|c_l|`` of an SH condition ``cond_sh (..., (cond_lmax+1)**2,
+    cond_channels)`` (e.g. the observation encoder's equivariant features). x: ``(..., M, c)``;
+    conditions broadcast against x's leading dims. Exact.
+    """
+
+    def __init__(
+        self,
+        lmax: int,
+        channels: int,
+        cond_dim: int = 0,
+        cond_lmax: int | None = None,
+        cond_channels: int = 0,
+        hidden: int | None = None,
+        eps: float = 1e-12,
+    ) -> None:
+        super().__init__()
+        _check_pos_int("channels", channels)
+        if cond_dim < 0:
+            raise ValueError(f"cond_dim must be >= 0, got {cond_dim=}")
+        if cond_lmax is not None:
+            _check_pos_int("cond_channels", cond_channels)
+        n_inv = cond_dim + (0 if cond_lmax is None else (cond_lmax + 1) * cond_channels)
+        if n_inv == 0:
+            raise ValueError("EFiLM needs cond_dim > 0 or cond_lmax with cond_channels > 0")
+        self.lmax, self.channels, self.cond_dim = lmax, channels, cond_dim
+        self.cond_lmax, self.cond_channels, self.eps = cond_lmax, cond_channels, eps
+        self.rep_in = self.rep_out = SHLayout(lmax, channels)
+        self.rep_cond = None if cond_lmax is None else SHLayout(cond_lmax, cond_channels)
+        self.mlp = _mlp(n_inv, hidden or max(n_inv, channels), (lmax + 2) * channels)
+        self.register_buffer("scale_row", degree_of_row(lmax), persistent=False)
+
+    def extra_repr(self) -> str:
+        return f"{self.rep_in}, cond_dim={self.cond_dim}, cond_sh={self.rep_cond}"
+
+    def invariants(self, cond: Tensor | None, cond_sh: Tensor | None) -> Tensor:
+        feats = []
+        if self.cond_dim:
+            if cond is None:
+                raise ValueError(f"cond (..., {self.cond_dim}) is required, got None")
+            _check_cond(cond, self.cond_dim)
+            feats.append(cond)
+        if self.cond_lmax is not None:
+            if cond_sh is None:
+                raise ValueError("cond_sh is required (cond_lmax was given), got None")
+            check_sh_features(cond_sh, self.cond_lmax, self.cond_channels, name="cond_sh")
+            feats.append(cond_sh[..., 0, :])
+            for l in range(1, self.cond_lmax + 1):
+                blk = cond_sh[..., l * l : (l + 1) ** 2, :]
+                feats.append(torch.sqrt(blk.pow(2).sum(-2) + self.eps))
+        if len(feats) > 1:  # broadcast the leading dims only
+            lead = torch.broadcast_shapes(*(f.shape[:-1] for f in feats))
+            feats = [f.expand(*lead, f.shape[-1]) for f in feats]
+        return torch.cat(feats, dim=-1)
+
+    def forward(
+        self, x: Tensor, cond: Tensor | None = None, cond_sh: Tensor | None = None
+    ) -> Tensor:
+        check_sh_features(x, self.lmax, self.channels)
+        p = self.mlp(self.invariants(cond, cond_sh)).unflatten(-1, (self.lmax + 2, self.channels))
+        y = x * (1.0 + p[..., self.scale_row, :])
+        return torch.cat([y[..., :1, :] + p[..., self.lmax + 1 :, :], y[..., 1:, :]], dim=-2)

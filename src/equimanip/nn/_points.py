@@ -1,0 +1,143 @@
+"""Point-cloud operations in pure torch: farthest-point sampling, kNN, gathers.
+
+All functions are batched over a leading `b` and work on any float dtype and device.
+Shape letters: `b` batch, `n` source points, `q` query points, `k` neighbours, `m` samples.
+Coordinates may be in any frame, as long as queries and sources share it; every result depends
+only on pairwise Euclidean distances, so it is invariant (indices) or equivariant (gathered
+values) under rigid motions of that frame, up to exact distance ties.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["farthest_point_sampling", "gather_points", "knn"]
+
+_KNN_CHUNK_ELEMENTS = 1 << 22  # bound on the (b, q_chunk, n) distance block held at once
+
+
+def _check_xyz(name: str, xyz: Tensor) -> None:
+    if not isinstance(xyz, Tensor):
+        raise ValueError(f"{name} must be a tensor, got {type(xyz).__name__}")
+    if xyz.dim() != 3 or xyz.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (b, n, 3), got {tuple(xyz.shape)}")
+    if not xyz.is_floating_point():
+        raise ValueError(f"{name} must be a float tensor, got dtype {xyz.dtype}")
+    check_finite(name, xyz)
+
+
+def check_finite(name: str, x: Tensor) -> None:
+    """ValueError naming `name` if `x` holds NaN or inf (one reduction in the common case;
+    skipped while `torch.compile` traces)."""
+    if torch.compiler.is_compiling():
+        return
+    if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or inf values")
+
+
+def farthest_point_sampling(
+    xyz: Tensor,
+    m: int,
+    *,
+    start: str | torch.Generator = "first",
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Batched farthest-point sampling.
+
+    Args:
+        xyz: (b, n, 3) points (any frame).
+        m: number of samples, 1 <= m <= n.
+        start: "first" starts every batch element at index 0 (deterministic: the result depends
+            only on the point order and pairwise distances, so it commutes with rigid motions);
+            "random" (or a `torch.Generator`) draws the start index uniformly per batch element.
+        generator: generator for `start="random"`.
+
+    Returns:
+        (b, m) int64 indices into n; sample 0 is the start, sample i maximises the distance to
+        samples 0..i-1 (ties go to the lowest index).
+    """
+    _check_xyz("xyz", xyz)
+    b, n, _ = xyz.shape
+    if not isinstance(m, int) or isinstance(m, bool) or m < 1 or m > n:
+        raise ValueError(f"m must be an int with 1 <= m <= n; got m={m!r}, n={n}")
+    if isinstance(start, torch.Generator):
+        generator, start = start, "random"
+    if start == "first":
+        cur = torch.zeros(b, dtype=torch.long, device=xyz.device)
+    elif start == "random":
+        cur = torch.randint(n, (b,), generator=generator, device="cpu").to(xyz.device)
+    else:
+        raise ValueError(f"start must be 'first', 'random' or a torch.Generator, got {start!r}")
+    idx = torch.empty(b, m, dtype=torch.long, device=xyz.device)
+    min_d2 = torch.full((b, n), float("inf"), dtype=xyz.dtype, device=xyz.device)
+    ar = torch.arange(b, device=xyz.device)
+    for i in range(m):  # sequential by definition; each step is O(b n)
+        idx[:, i] = cur
+        d2 = (xyz - xyz[ar, cur].unsqueeze(1)).square().sum(-1)  # (b, n)
+        min_d2 = torch.minimum(min_d2, d2)
+        cur = min_d2.argmax(-1)
+    return idx
+
+
+def knn(query: Tensor, source: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """k nearest source points of every query point (Euclidean), nearest first.
+
+    Candidates are ranked on squared distances from a matrix product in chunks of queries (bounded
+    memory); the returned distances are recomputed exactly from coordinate differences.
+
+    Args:
+        query: (b, q, 3) query points; source: (b, n, 3) source points, same frame.
+        k: neighbours per query, 1 <= k <= n.
+
+    Returns:
+        idx (b, q, k) int64 into n, dist (b, q, k) L2 distances (ascending).
+    """
+    _check_xyz("query", query)
+    _check_xyz("source", source)
+    if query.shape[0] != source.shape[0]:
+        raise ValueError(
+            f"query and source batch sizes differ: {tuple(query.shape)} vs {tuple(source.shape)}"
+        )
+    b, q, _ = query.shape
+    n = source.shape[1]
+    if not isinstance(k, int) or isinstance(k, bool) or k < 1 or k > n:
+        raise ValueError(f"k must be an int with 1 <= k <= n (source points); got k={k!r}, n={n}")
+    source = source.to(query.dtype)
+    chunk = max(1, _KNN_CHUNK_ELEMENTS // max(1, b * n))
+    sq_src = source.square().sum(-1).unsqueeze(1)  # (b, 1, n)
+    parts = []
+    for s in range(0, q, chunk):
+        qc = query[:, s : s + chunk]  # (b, qc, 3)
+        # ||q||^2 is constant per row: rank by ||p||^2 - 2 q.p
+        score = torch.baddbmm(sq_src, qc, source.transpose(1, 2), alpha=-2.0)  # (b, qc, n)
+        parts.append(score.topk(k, dim=-1, largest=False, sorted=True).indices)
+    idx = torch.cat(parts, dim=1)  # (b, q, k)
+    nbr = gather_points(source, idx)  # (b, q, k, 3)
+    dist = (nbr - query.unsqueeze(2)).square().sum(-1).sqrt()
+    dist, order = dist.sort(dim=-1, stable=True)  # exact order (the mm ranking can swap near-ties)
+    idx = idx.gather(-1, order)
+    return idx, dist
+
+
+def gather_points(x: Tensor, idx: Tensor) -> Tensor:
+    """Per-batch gather along the point axis.
+
+    Args:
+        x: (b, n, *f) per-point values; idx: (b, *s) int64 indices into n.
+
+    Returns:
+        (b, *s, *f) with out[i, j...] = x[i, idx[i, j...]].
+    """
+    if x.dim() < 2:
+        raise ValueError(f"x must have shape (b, n, ...), got {tuple(x.shape)}")
+    if idx.dim() < 1 or idx.shape[0] != x.shape[0]:
+        raise ValueError(
+            f"idx must have shape (b, ...) with b={x.shape[0]}, got {tuple(idx.shape)}"
+        )
+    b, n = x.shape[:2]
+    feat = x.shape[2:]
+    offset = (torch.arange(b, device=idx.device) * n).view(b, *([1] * (idx.dim() - 1)))
+    flat = x.reshape(b * n, *feat)
+    out = flat.index_select(0, (idx + offset).reshape(-1))
+    return out.view(*idx.shape, *feat)

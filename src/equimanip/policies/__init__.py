@@ -1,0 +1,37 @@
+"""equimanip.policies: the policy protocol, registry, checkpoints and rollout controller.
+
+Families live in sub-packages (``dp``, ``dp3``, ``equibot``, ...) and register themselves on
+import; :func:`policy_names` imports the built-in ones.
+"""
+
+from .base import (
+    Policy,
+    PolicyConfig,
+    config_class,
+    config_from_dict,
+    config_to_dict,
+    load_policy,
+    load_policy_weights,
+    make_policy,
+    policy_class,
+    policy_names,
+    register_policy,
+    save_policy,
+)
+from .controller import ChunkedController
+
+__all__ = [
+    "ChunkedController",
+    "Policy",
+    "PolicyConfig",
+    "config_class",
+    "config_from_dict",
+    "config_to_dict",
+    "load_policy",
+    "load_policy_weights",
+    "make_policy",
+    "policy_class",
+    "policy_names",
+    "register_policy",
+    "save_policy",
+]

@@ -1,0 +1,96 @@
+"""ChunkedController: the one rollout controller of every action-chunk policy.
+
+Keeps the last ``n_obs_steps`` observations (the first frame of an episode is repeated to fill
+the history) and a queue of ``n_action_steps`` actions; predicts a new chunk when the queue is
+empty::
+
+    ctrl = ChunkedController(policy)
+    ctrl.reset()
+    while not done:
+        action = ctrl.act(obs)      # obs: {key: (...)} one unbatched frame, world frame
+        obs, ... = env.step(action) # action: (10,) numpy float32
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["ChunkedController"]
+
+
+class ChunkedController:
+    """Observation history + action queue around ``policy.predict_action``.
+
+    Args:
+        policy: a :class:`~equimanip.policies.Policy` (``config.n_obs_steps``,
+            ``config.n_action_steps``, ``config.action_start``, ``config.obs_keys``).
+        generator: optional ``torch.Generator`` passed to ``predict_action`` (reproducible
+            rollouts); on the policy's device.
+        n_action_steps: override of ``config.n_action_steps`` (actions executed per chunk).
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        *,
+        generator: torch.Generator | None = None,
+        n_action_steps: int | None = None,
+    ) -> None:
+        cfg = policy.config
+        self.policy = policy
+        self.generator = generator
+        self.n_obs_steps = int(cfg.n_obs_steps)
+        start = int(getattr(cfg, "action_start", cfg.n_obs_steps - 1))
+        n_act = int(cfg.n_action_steps if n_action_steps is None else n_action_steps)
+        if n_act < 1 or start + n_act > cfg.horizon:
+            raise ValueError(
+                f"n_action_steps={n_act} must be in [1, horizon - action_start = "
+                f"{cfg.horizon - start}]"
+            )
+        self.action_start, self.n_action_steps = start, n_act
+        self.obs_keys = tuple(cfg.obs_keys)
+        self._history: deque[dict[str, torch.Tensor]] = deque(maxlen=self.n_obs_steps)
+        self._queue: deque[np.ndarray] = deque()
+        self.n_predictions = 0
+
+    def reset(self) -> None:
+        """Start a new episode: clear history and queue, and reset the policy."""
+        self._history.clear()
+        self._queue.clear()
+        self.policy.reset()
+
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """One unbatched observation frame ``{key: array (...)}`` -> action (action_dim,)
+        float32, world frame. Extra keys are ignored; a missing key raises ValueError."""
+        device = next(self.policy.buffers()).device
+        frame = {}
+        for k in self.obs_keys:
+            if k not in obs:
+                raise ValueError(
+                    f"ChunkedController: observation lacks key {k!r}; got {sorted(obs)}"
+                )
+            x = torch.as_tensor(np.asarray(obs[k]) if not torch.is_tensor(obs[k]) else obs[k])
+            if x.is_floating_point():
+                x = x.to(torch.float32)
+            frame[k] = x.to(device)
+        if not self._history:
+            for _ in range(self.n_obs_steps):
+                self._history.append(frame)
+        else:
+            self._history.append(frame)
+        if not self._queue:
+            batch = {k: torch.stack([f[k] for f in self._history])[None] for k in self.obs_keys}
+            was_training = self.policy.training
+            self.policy.eval()
+            with torch.no_grad():
+                chunk = self.policy.predict_action(batch, generator=self.generator)
+            self.policy.train(was_training)
+            chunk = chunk[0, self.action_start : self.action_start + self.n_action_steps]
+            self._queue.extend(chunk.detach().to("cpu", torch.float32).numpy())
+            self.n_predictions += 1
+        return self._queue.popleft()

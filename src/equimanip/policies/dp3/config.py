@@ -1,0 +1,85 @@
+"""3D Diffusion Policy (Ze et al., RSS 2024) configuration."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..base import PolicyConfig
+from ..components import ObsEncoderConfig, SchedulerConfig, UNetConfig
+
+__all__ = ["DP3Config"]
+
+
+def _dp3_unet() -> UNetConfig:
+    return UNetConfig(down_dims=(512, 1024, 2048), step_embed_dim=128)
+
+
+def _dp3_encoder() -> ObsEncoderConfig:
+    # DP3 encoder: point MLP 3->64->128->256 (LayerNorm + ReLU), max-pool, -> 64;
+    # state MLP 13 -> 64 -> 64
+    return ObsEncoderConfig(
+        point_channels=(64, 128, 256),
+        point_out_dim=64,
+        point_layernorm=True,
+        state_hidden=(64,),
+        state_out_dim=64,
+    )
+
+
+def _dp3_scheduler() -> SchedulerConfig:
+    return SchedulerConfig(
+        kind="ddim", num_train_timesteps=100, num_inference_steps=10, prediction_type="sample"
+    )
+
+
+@dataclass(kw_only=True)
+class DP3Config(PolicyConfig):
+    """``dp3``: point cloud + proprio, DDIM 10 steps, predicts the clean sample.
+
+    Sub-configs: ``unet`` (DP3's widths 512/1024/2048; :meth:`cpu` uses 64/128/256),
+    ``encoder``, ``scheduler``.
+    """
+
+    name: str = "dp3"
+    obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos")
+    unet: UNetConfig = field(default_factory=_dp3_unet)
+    encoder: ObsEncoderConfig = field(default_factory=_dp3_encoder)
+    scheduler: SchedulerConfig = field(default_factory=_dp3_scheduler)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if "point_cloud" not in self.obs_keys:
+            raise ValueError(
+                f"{self.obs_keys=} must contain 'point_cloud' (dp3 is a point-cloud "
+                "policy; use dp for state-only)"
+            )
+        if self.horizon % self.unet.time_divisor:
+            raise ValueError(
+                f"{self.horizon=} must be a multiple of {self.unet.time_divisor} "
+                f"(2 ** (len(unet.down_dims) - 1), {self.unet.down_dims=})"
+            )
+
+    @classmethod
+    def tiny(cls, **kwargs) -> DP3Config:
+        """Test sizes: U-Net (16, 32), step embedding 16, small encoders, 4 sampling steps."""
+        sched = _dp3_scheduler()
+        sched.num_inference_steps = 4
+        kwargs.setdefault("scheduler", sched)
+        kwargs.setdefault("unet", UNetConfig(down_dims=(16, 32), step_embed_dim=16))
+        kwargs.setdefault(
+            "encoder",
+            ObsEncoderConfig(
+                point_channels=(16, 32),
+                point_out_dim=16,
+                point_layernorm=True,
+                state_hidden=(16,),
+                state_out_dim=16,
+            ),
+        )
+        return cls(**kwargs)
+
+    @classmethod
+    def cpu(cls, **kwargs) -> DP3Config:
+        """The small CPU preset (U-Net 64/128/256)."""
+        kwargs.setdefault("unet", UNetConfig.cpu())
+        return cls(**kwargs)

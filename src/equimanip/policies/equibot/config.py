@@ -1,0 +1,134 @@
+"""EquiBot configuration and its presets ("cpu", "paper")."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from ..base import PolicyConfig
+from ..components import SchedulerConfig
+
+__all__ = ["EquiBotConfig", "PRESETS", "equibot_preset"]
+
+
+@dataclass(kw_only=True)
+class EquiBotConfig(PolicyConfig):
+    """SIM(3)-equivariant diffusion policy (EquiBot, CoRL 2024). Defaults = the "cpu" preset.
+
+    Attributes:
+        encoder_hidden: vector channels of the point encoder (paper 128).
+        encoder_latent: vector channels of the equivariant latent (invariant latent: 3x).
+        encoder_layers: [feature, global mean] blocks of the encoder (paper 4).
+        knn_k: neighbours per point for the encoder's edge features (paper 8).
+        encode_all_frames: encode every observed point cloud (else only the latest).
+        encoder_points: encode at most this many points per cloud, taken at evenly spaced
+            indices (a choice independent of the coordinates, so still exactly equivariant);
+            0 = all points. The encoder's per-edge layer is the training cost on a CPU.
+        widths: U-Net vector channels per level (paper 256/512/1024).
+        scalar_widths: U-Net scalar channels per level (empty: widths // 4, at least 8).
+        kernel_size: U-Net temporal kernel (odd).
+        step_embed_dim: diffusion-step embedding width (even).
+        scheduler: the shared diffusion sampler (diffusers DDPM / DDIM): the paper uses DDPM
+            with 100 steps in simulation and DDIM with 8 on the real robot.
+        position_margin: the normaliser's scale for canonical positions is the largest canonical
+            norm seen when fitting times this margin (room for chunks reaching further).
+    """
+
+    name: str = "equibot"
+    obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos")
+    encoder_hidden: int = 32
+    encoder_latent: int = 16
+    encoder_layers: int = 2
+    knn_k: int = 8
+    encode_all_frames: bool = True
+    encoder_points: int = 0
+    widths: tuple[int, ...] = (32, 64, 128)
+    scalar_widths: tuple[int, ...] = ()
+    kernel_size: int = 5
+    step_embed_dim: int = 64
+    scheduler: SchedulerConfig = field(
+        default_factory=lambda: SchedulerConfig(kind="ddim", num_train_timesteps=100,
+                                                num_inference_steps=8)
+    )
+    position_margin: float = 1.5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.widths = tuple(self.widths)
+        self.scalar_widths = tuple(self.scalar_widths)
+        for f in ("encoder_hidden", "encoder_latent", "encoder_layers", "knn_k", "kernel_size",
+                  "step_embed_dim"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"EquiBotConfig.{f}={v!r} must be a positive int")
+        if self.encoder_points and self.encoder_points < self.knn_k + 1:
+            raise ValueError(f"{self.encoder_points=} must be 0 (all) or >= knn_k + 1 = "
+                             f"{self.knn_k + 1}")
+        if "point_cloud" not in self.obs_keys or "agent_pos" not in self.obs_keys:
+            raise ValueError(f"{self.obs_keys=} must contain 'point_cloud' and 'agent_pos'")
+        if self.action_dim != 10:
+            raise ValueError(f"{self.action_dim=} must be 10 (position + 6-D rotation + finger)")
+        if not self.widths or min(self.widths) < 1:
+            raise ValueError(f"{self.widths=} must be a non-empty tuple of positive ints")
+        if self.scalar_widths and (len(self.scalar_widths) != len(self.widths)
+                                   or min(self.scalar_widths) < 1):
+            raise ValueError(f"{self.scalar_widths=} must be empty or match {self.widths=}")
+        if self.horizon % 2 ** (len(self.widths) - 1):
+            raise ValueError(f"{self.horizon=} must be divisible by 2**(len(widths)-1)="
+                             f"{2 ** (len(self.widths) - 1)}")
+        if self.kernel_size % 2 != 1:
+            raise ValueError(f"{self.kernel_size=} must be odd")
+        if self.step_embed_dim % 2 or self.step_embed_dim < 4:
+            raise ValueError(f"{self.step_embed_dim=} must be even and >= 4")
+        if not isinstance(self.scheduler, SchedulerConfig):
+            raise ValueError(f"scheduler must be a SchedulerConfig, got {self.scheduler!r}")
+        if not self.position_margin >= 1.0:
+            raise ValueError(f"{self.position_margin=} must be >= 1")
+
+    @classmethod
+    def tiny(cls, **kwargs) -> EquiBotConfig:
+        """Test sizes: horizon 8, encoder 8 x 1 layer, U-Net (8, 16), DDIM 8."""
+        base = dict(horizon=8, n_action_steps=4, encoder_hidden=8, encoder_latent=4,
+                    encoder_layers=1, widths=(8, 16), scalar_widths=(8, 8), step_embed_dim=8)
+        return cls(**{**base, **kwargs})
+
+    @classmethod
+    def cpu(cls, **kwargs) -> EquiBotConfig:
+        """The "cpu" preset (see PRESETS), with field overrides."""
+        return equibot_preset("cpu", **kwargs)
+
+    @classmethod
+    def paper(cls, **kwargs) -> EquiBotConfig:
+        """The "paper" preset (see PRESETS), with field overrides."""
+        return equibot_preset("paper", **kwargs)
+
+    @property
+    def unet_scalar_widths(self) -> tuple[int, ...]:
+        return self.scalar_widths or tuple(max(8, w // 4) for w in self.widths)
+
+
+PRESETS: dict[str, dict] = {
+    # small enough to train on 2 CPU cores: latest cloud only, at most 256 points
+    "cpu": dict(encoder_hidden=32, encoder_latent=16, encoder_layers=2, widths=(32, 64, 128),
+                encode_all_frames=False, encoder_points=256,
+                step_embed_dim=64,
+                scheduler=dict(kind="ddim", num_train_timesteps=100, num_inference_steps=8)),
+    # the paper: encoder 4 layers x 128, U-Net 256/512/1024, DDPM 100
+    "paper": dict(encoder_hidden=128, encoder_latent=64, encoder_layers=4,
+                  widths=(256, 512, 1024), step_embed_dim=128,
+                  scheduler=dict(kind="ddpm", num_train_timesteps=100, num_inference_steps=100)),
+}
+
+
+def equibot_preset(preset: str = "cpu", **overrides) -> EquiBotConfig:
+    """``EquiBotConfig`` of a named preset ("cpu" or "paper"), with field overrides."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown EquiBot preset={preset!r}; presets: {sorted(PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(EquiBotConfig)}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise ValueError(f"EquiBotConfig has no field(s) {bad}")
+    kw = {**PRESETS[preset], **overrides}
+    if isinstance(kw["scheduler"], dict):
+        kw["scheduler"] = SchedulerConfig(**kw["scheduler"])
+    return EquiBotConfig(**kw)

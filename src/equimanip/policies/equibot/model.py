@@ -1,0 +1,270 @@
+"""EquiBot (Yang et al., CoRL 2024): a SIM(3)-equivariant diffusion policy.
+
+    point clouds (b, t, n, 3) ──SIM3Encoder──> centroid c, scale σ (latest frame),
+                                               vector latents Z (b, F·L, 3), invariant z
+    agent_pos (b, t, 13) ──canonicalise (c, σ)──> vectors (b, t, 3, 3), finger (b, t)
+    cond_vec = [Z, agent vectors]          (rotate with the scene)
+    cond     = [step embedding, z, finger, VNInvariant(cond_vec)]   (invariant)
+    noisy canonical action (b, h, 10) ──VecConditionalUnet1d(cond, cond_vec)──> noise
+    sampled canonical action ──decanonicalise (c, σ)──> world action (b, h, 10)
+
+Everything between canonicalisation and decanonicalisation sees only centred, scale-normalised
+quantities, so SO(3) equivariance of the layers gives SIM(3) equivariance of the policy.
+
+Sampling is run in the frame of the latest gripper orientation ``Q`` (Gram-Schmidt of the
+observed gripper axes): the sampler's state is ``Q^T x`` and the denoiser is rotated around it.
+Since ``Q`` rotates with the scene and the Gaussian is isotropic, the sampled distribution is
+unchanged, and the SAME noise seed maps ``g·obs`` to ``g·action`` exactly (also with the
+sampler's per-component clipping, which acts in that invariant frame).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ...nn._vector_neurons import VNInvariant
+from ..base import Policy, register_policy
+from ..components import DiffusionSampler, SinusoidalEmbedding
+from .canon import (
+    ACTION_COMPONENTS,
+    AGENT_POS_COMPONENTS,
+    canonicalize,
+    decanonicalize,
+    normalizer_layout,
+)
+from .config import EquiBotConfig
+from .encoder import SIM3Encoder, check_point_cloud
+from .unet import VecConditionalUnet1d
+
+__all__ = ["EquiBotPolicy"]
+
+AGENT_KEY = "agent_pos_canonical"
+ACTION_KEY = "action_canonical"
+_N_AGENT_VEC = sum(c.is_vector for c in AGENT_POS_COMPONENTS)  # 3
+_N_AGENT_SCA = len(AGENT_POS_COMPONENTS) - _N_AGENT_VEC  # 1
+_N_ACT_VEC = sum(c.is_vector for c in ACTION_COMPONENTS)  # 3
+_N_ACT_SCA = len(ACTION_COMPONENTS) - _N_ACT_VEC  # 1
+_FIT_MAX_FRAMES = 4096
+
+
+def _gram_schmidt(a: Tensor, b: Tensor) -> Tensor:
+    """Columns (a, b) (..., 3) -> rotation (..., 3, 3) with first column a/|a| (equivariant)."""
+    x = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    y = b - (x * b).sum(-1, keepdim=True) * x
+    y = y / y.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return torch.stack([x, y, torch.cross(x, y, dim=-1)], dim=-1)
+
+
+def _check_finite(x: Tensor, key: str) -> None:
+    if bool(torch.isnan(x).any()):
+        raise ValueError(f"NaN in batch key {key!r}")
+    if bool(torch.isinf(x).any()):
+        raise ValueError(f"inf in batch key {key!r}")
+
+
+def _flat(vectors: Tensor, scalars: Tensor) -> Tensor:
+    return torch.cat([vectors.flatten(-2), scalars], dim=-1)
+
+
+def _unflat(x: Tensor, n_vec: int) -> tuple[Tensor, Tensor]:
+    return x[..., : 3 * n_vec].unflatten(-1, (n_vec, 3)), x[..., 3 * n_vec :]
+
+
+class EquiBotPolicy(Policy):
+    """See the module docstring; ``predict_action`` returns (b, horizon, 10), world frame."""
+
+    config_class = EquiBotConfig
+
+    def __init__(self, config: EquiBotConfig) -> None:
+        super().__init__(config)
+        c = config
+        self.encoder = SIM3Encoder(hidden=c.encoder_hidden, latent=c.encoder_latent,
+                                   layers=c.encoder_layers, k=c.knn_k)
+        frames = c.n_obs_steps if c.encode_all_frames else 1
+        n_cond_vec = frames * c.encoder_latent + c.n_obs_steps * _N_AGENT_VEC
+        self.cond_readout = VNInvariant(n_cond_vec, frame=3)
+        e = c.step_embed_dim
+        self.step_embedding = SinusoidalEmbedding(e)
+        self.step_mlp = nn.Sequential(nn.Linear(e, 4 * e), nn.Mish(), nn.Linear(4 * e, e))
+        cond_dim = (e + frames * self.encoder.invariant_dim + c.n_obs_steps * _N_AGENT_SCA
+                    + 3 * n_cond_vec)
+        self.unet = VecConditionalUnet1d(
+            vec_in=_N_ACT_VEC, scalar_in=_N_ACT_SCA, cond_dim=cond_dim, cond_vec=n_cond_vec,
+            widths=c.widths, scalar_widths=c.unet_scalar_widths, kernel=c.kernel_size,
+        )
+        self.sampler = DiffusionSampler(c.scheduler)
+
+    # ---------------------------------------------------------------- normalisation
+    def normalizer_layouts(self) -> dict[str, list[tuple[str, int]]]:
+        return {AGENT_KEY: normalizer_layout(AGENT_POS_COMPONENTS),
+                ACTION_KEY: normalizer_layout(ACTION_COMPONENTS)}
+
+    @torch.no_grad()
+    def fit_normalizer(self, data: Any) -> None:
+        """Fit the encoder's reference size and the canonical statistics.
+
+        ``data``: a dataset (``.store``), a store, or ``{key: array}`` with ``point_cloud``
+        (T, n, 3+), ``agent_pos`` (T, 13) and ``action`` (T, 10) per frame (leading dims are
+        flattened). Each frame is canonicalised with its own cloud's centroid and scale; the
+        positions' isotropic scale is then widened by ``config.position_margin``.
+        """
+        store = getattr(data, "store", data)
+        arrays = {}
+        for k in ("point_cloud", "agent_pos", "action"):
+            if k not in store:
+                raise ValueError(f"policy 'equibot' needs key {k!r}, which the dataset lacks")
+            x = store[k]
+            x = x if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x[...]))
+            arrays[k] = x.to(torch.float64)
+        pc = arrays["point_cloud"]
+        pc = self._subsample(pc.reshape(-1, *pc.shape[-2:])[..., :3])
+        agent = arrays["agent_pos"].reshape(-1, 13)
+        action = arrays["action"].reshape(-1, 10)
+        if not pc.shape[0] == agent.shape[0] == action.shape[0]:
+            raise ValueError(f"fit_normalizer: point_cloud, agent_pos and action need the same "
+                             f"number of frames; got {pc.shape[0]}, {agent.shape[0]}, "
+                             f"{action.shape[0]}")
+        if pc.shape[0] > _FIT_MAX_FRAMES:  # evenly spaced subset bounds the cost
+            sel = torch.linspace(0, pc.shape[0] - 1, _FIT_MAX_FRAMES).round().long()
+            pc, agent, action = pc[sel], agent[sel], action[sel]
+        self.encoder.fit_reference(pc)
+        centroid, spread = check_point_cloud(pc, self.config.knn_k)
+        scale = spread / self.encoder.ref_size
+        flat = {AGENT_KEY: _flat(*canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)),
+                ACTION_KEY: _flat(*canonicalize(action, ACTION_COMPONENTS, centroid, scale))}
+        self.normalizer.fit(flat)
+        stats = self.normalizer.get_stats()
+        for key, st in stats.items():
+            i = 0
+            for kind, width in self.normalizer.layouts[key]:
+                if kind == "vector":
+                    st["scale"][i : i + width] *= self.config.position_margin
+                i += width
+        self.normalizer.set_stats(stats)
+
+    # ---------------------------------------------------------------- conditioning
+    def _obs(self, obs: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+        c = self.config
+        out = []
+        for k in ("point_cloud", "agent_pos"):
+            x = obs.get(f"obs/{k}", obs.get(k))
+            if x is None:
+                raise ValueError(f"policy 'equibot' needs observation key {k!r}; got {sorted(obs)}")
+            if x.ndim < 3 or x.shape[1] != c.n_obs_steps:
+                raise ValueError(f"observation {k!r} must be (b, n_obs_steps={c.n_obs_steps}, "
+                                 f"...); got shape {tuple(x.shape)}")
+            out.append(x)
+        pc, agent = out
+        if pc.ndim != 4 or pc.shape[-1] < 3:
+            raise ValueError(f"observation 'point_cloud' must be (b, t, n, 3[+k]); got "
+                             f"{tuple(pc.shape)}")
+        if agent.ndim != 3 or agent.shape[-1] != 13:
+            raise ValueError(
+                f"observation 'agent_pos' must be (b, t, 13); got {tuple(agent.shape)}"
+            )
+        _check_finite(agent, "agent_pos")
+        dtype = self.encoder.edge.weight.dtype
+        return pc[..., :3].to(dtype), agent.to(dtype)
+
+    def condition(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """Observations (world frame) -> centroid (b, 3), scale (b,), frame Q (b, 3, 3) and the
+        U-Net conditions ``cond`` (b, d) (invariant) and ``cond_vec`` (b, e, 3) (equivariant)."""
+        pc, agent = self._obs(obs)
+        pc = self._subsample(pc)
+        b, t, n, _ = pc.shape
+        # validate every frame before any network runs (shape, NaN, n < k + 1, zero spread)
+        check_point_cloud(pc.reshape(b * t, n, 3), self.config.knn_k, name="point_cloud")
+        frames = pc if self.config.encode_all_frames else pc[:, -1:]
+        f = frames.shape[1]
+        enc = self.encoder(frames.reshape(b * f, n, 3))
+        centroid = enc.centroid.reshape(b, f, 3)[:, -1]  # the latest frame canonicalises
+        scale = enc.scale.reshape(b, f)[:, -1]
+        vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)
+        vec, sca = _unflat(self.normalizer.normalize(AGENT_KEY, _flat(vec, sca)), _N_AGENT_VEC)
+        cond_vec = torch.cat([enc.equivariant.reshape(b, -1, 3), vec.reshape(b, -1, 3)], dim=1)
+        cond = torch.cat([enc.invariant.reshape(b, -1), sca.reshape(b, -1),
+                          self.cond_readout(cond_vec)], dim=-1)
+        frame = _gram_schmidt(vec[:, -1, 1], vec[:, -1, 2])  # latest gripper axes x, y
+        return {"centroid": centroid, "scale": scale, "frame": frame, "cond": cond,
+                "cond_vec": cond_vec}
+
+    def _subsample(self, pc: Tensor) -> Tensor:
+        """(..., n, 3) -> (..., m, 3) at evenly spaced indices when n > encoder_points."""
+        m, n = self.config.encoder_points, pc.shape[-2]
+        if not m or n <= m:
+            return pc
+        idx = torch.linspace(0, n - 1, m, device=pc.device).round().long()
+        return pc.index_select(-2, idx)
+
+    def denoise(self, x: Tensor, timesteps: Tensor, cond: Tensor, cond_vec: Tensor) -> Tensor:
+        """Noise prediction in the canonical frame: x (b, h, 10) normalized canonical action,
+        timesteps (b,) -> (b, h, 10). SO(3)-equivariant in (x's vectors, cond_vec)."""
+        vec, sca = _unflat(x, _N_ACT_VEC)  # (b, h, 3, 3), (b, h, 1)
+        emb = self.step_mlp(self.step_embedding(timesteps).to(cond.dtype))
+        v, s = self.unet(vec.permute(0, 2, 3, 1), sca.transpose(1, 2),
+                         torch.cat([emb, cond], dim=-1), cond_vec)
+        return _flat(v.permute(0, 3, 1, 2), s.transpose(1, 2))
+
+    def predict_noise(self, obs: Mapping[str, Tensor], x: Tensor, timesteps: Tensor) -> Tensor:
+        """Observations (world) + noisy normalized canonical action (b, h, 10) -> noise."""
+        cnd = self.condition(obs)
+        return self.denoise(x, timesteps, cnd["cond"], cnd["cond_vec"])
+
+    # ---------------------------------------------------------------- policy API
+    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        a = self.prepare_action_raw(batch)
+        cnd = self.condition(batch)
+        x0 = self._canonical_action(a, cnd)
+        noisy, target, t = self.sampler.noise(x0)
+        pred = self.denoise(noisy, t, cnd["cond"], cnd["cond_vec"])
+        loss = F.mse_loss(pred, target)
+        return loss, {"loss": float(loss.detach())}
+
+    @torch.no_grad()
+    def predict_action(self, obs: Mapping[str, Tensor],
+                       generator: torch.Generator | None = None) -> Tensor:
+        cnd = self.condition(obs)
+        q = cnd["frame"]  # (b, 3, 3)
+        cond, cond_vec = cnd["cond"], cnd["cond_vec"]
+        b = cond.shape[0]
+
+        def rotate(x: Tensor, r: Tensor) -> Tensor:  # vectors of (b, h, 10) by r (b, 3, 3)
+            vec, sca = _unflat(x, _N_ACT_VEC)
+            return _flat(torch.einsum("bij,bhkj->bhki", r, vec), sca)
+
+        def denoise_local(x_local: Tensor, t: Tensor) -> Tensor:
+            eps = self.denoise(rotate(x_local, q), t, cond, cond_vec)
+            return rotate(eps, q.transpose(1, 2))
+
+        shape = (b, self.config.horizon, self.config.action_dim)
+        x_local = self.sampler.sample(denoise_local, shape, generator=generator,
+                                      device=cond.device, dtype=cond.dtype)
+        x0 = self.normalizer.unnormalize(ACTION_KEY, rotate(x_local, q))
+        vec, sca = _unflat(x0, _N_ACT_VEC)
+        return decanonicalize(vec, sca, ACTION_COMPONENTS, self.config.action_dim,
+                              cnd["centroid"], cnd["scale"])
+
+    # ---------------------------------------------------------------- helpers
+    def prepare_action_raw(self, batch: Mapping[str, Tensor]) -> Tensor:
+        if "action" not in batch:
+            raise ValueError(f"batch needs key 'action'; got {sorted(batch)}")
+        a, c = batch["action"], self.config
+        if a.ndim != 3 or a.shape[1:] != (c.horizon, c.action_dim):
+            raise ValueError(f"batch['action'] must be (b, horizon={c.horizon}, "
+                             f"{c.action_dim}); got {tuple(a.shape)}")
+        _check_finite(a, "action")
+        return a.to(self.encoder.edge.weight.dtype)
+
+    def _canonical_action(self, a: Tensor, cnd: Mapping[str, Tensor]) -> Tensor:
+        """World action (b, h, 10) -> normalized canonical action (b, h, 10)."""
+        vec, sca = canonicalize(a, ACTION_COMPONENTS, cnd["centroid"], cnd["scale"])
+        return self.normalizer.normalize(ACTION_KEY, _flat(vec, sca))
+
+
+register_policy("equibot")(EquiBotConfig, EquiBotPolicy)

@@ -1,0 +1,1 @@
+"""equimanip.serve."""

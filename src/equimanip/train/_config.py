@@ -1,0 +1,95 @@
+"""Training configuration: run settings only (the model's settings live in the policy config)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = ["TrainConfig"]
+
+
+@dataclass(kw_only=True)
+class TrainConfig:
+    """Settings of one training run; independent of the policy.
+
+    Length: ``steps`` (optimizer steps) and/or ``minutes`` (wall clock). With both, training
+    stops at whichever comes first and the learning-rate schedule spans ``steps``. With
+    ``minutes`` only, the schedule spans the number of steps the first ``calibration_steps``
+    predict for the budget (stored in the checkpoint, so a resume keeps it).
+
+    ``batch_size`` is the global batch: under ``torchrun`` each of the ``w`` processes draws
+    ``batch_size // w`` samples (it must divide).
+    """
+
+    steps: int | None = None
+    minutes: float | None = None
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    betas: tuple[float, float] = (0.95, 0.999)
+    warmup: int = 500
+    # EMA (Diffusion Policy's power schedule): decay = 1 - (1 + k / inv_gamma) ** -power,
+    # clamped to [ema_min, ema_max]; k counts EMA updates after the first one.
+    ema: bool = True
+    ema_inv_gamma: float = 1.0
+    ema_power: float = 0.75
+    ema_min: float = 0.0
+    ema_max: float = 0.9999
+    grad_clip: float | None = 1.0
+    ckpt_every: int = 1000
+    keep_checkpoints: int = 2
+    log_every: int = 50
+    eval_every: int = 0
+    eval_task: str | None = None
+    eval_settings: tuple[str, ...] = ("canonical",)
+    eval_episodes: int = 10
+    eval_workers: int = 1
+    seed: int = 0
+    num_workers: int = 0
+    device: str = "auto"
+    tensorboard: bool = False
+    progress: bool = True
+    find_unused_parameters: bool = False
+    calibration_steps: int = 20
+
+    def __post_init__(self) -> None:
+        if self.steps is None and self.minutes is None:
+            raise ValueError("TrainConfig needs steps or minutes (both are None)")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"TrainConfig: {self.steps=} must be >= 1")
+        if self.minutes is not None and not (self.minutes > 0 and math.isfinite(self.minutes)):
+            raise ValueError(f"TrainConfig: {self.minutes=} must be a positive number")
+        if self.batch_size < 1:
+            raise ValueError(f"TrainConfig: {self.batch_size=} must be >= 1")
+        if not (self.lr > 0):
+            raise ValueError(f"TrainConfig: {self.lr=} must be > 0")
+        if self.weight_decay < 0:
+            raise ValueError(f"TrainConfig: {self.weight_decay=} must be >= 0")
+        if self.warmup < 0:
+            raise ValueError(f"TrainConfig: {self.warmup=} must be >= 0")
+        if not (0.0 <= self.ema_min <= self.ema_max < 1.0):
+            raise ValueError(
+                f"TrainConfig: need 0 <= ema_min <= ema_max < 1, got {self.ema_min=}, "
+                f"{self.ema_max=}"
+            )
+        if self.ema_inv_gamma <= 0 or self.ema_power <= 0:
+            raise ValueError(
+                f"TrainConfig: {self.ema_inv_gamma=} and {self.ema_power=} must be > 0"
+            )
+        if self.grad_clip is not None and not (self.grad_clip > 0):
+            raise ValueError(f"TrainConfig: {self.grad_clip=} must be > 0 or None")
+        for name in ("ckpt_every", "log_every", "eval_every", "num_workers"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig: {name}={getattr(self, name)!r} must be >= 0")
+        if self.keep_checkpoints < 1:
+            raise ValueError(f"TrainConfig: {self.keep_checkpoints=} must be >= 1")
+        if self.eval_every > 0 and self.eval_episodes < 1:
+            raise ValueError(f"TrainConfig: {self.eval_episodes=} must be >= 1")
+        if self.calibration_steps < 1:
+            raise ValueError(f"TrainConfig: {self.calibration_steps=} must be >= 1")
+        if self.device != "auto" and not (
+            self.device == "cpu" or self.device.startswith("cuda") or self.device == "mps"
+        ):
+            raise ValueError(f"TrainConfig: {self.device=} must be auto, cpu, cuda[:i] or mps")
+        self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
+        self.eval_settings = tuple(self.eval_settings)

@@ -1,0 +1,246 @@
+"""``equimanip train``: build a registered policy, its dataset from the policy's window, fit the
+normalizer, train with the one trainer.
+
+    equimanip train --policy dp3 --data demos.zarr --out runs/dp3 --minutes 5 --preset cpu
+    torchrun --nproc_per_node 2 -m equimanip.cli train ...        # data parallel (gloo / nccl)
+
+The run directory receives ``policy/`` (the EMA policy, ``load_policy`` reads it),
+``checkpoints/``, ``log.jsonl``, ``train_config.json``, ``policy.json``, ``data.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from equimanip.data import KeyframeDataset, ReplayStore, SequenceDataset
+from equimanip.policies import (
+    PolicyConfig,
+    config_class,
+    config_from_dict,
+    config_to_dict,
+    make_policy,
+    policy_class,
+)
+
+from ._config import TrainConfig
+from ._loop import train
+
+__all__ = ["Args", "build_dataset", "build_policy_config", "main"]
+
+PRESETS = ("default", "cpu", "tiny")
+
+
+@dataclass(kw_only=True)
+class Args:
+    """Train a policy on a demonstration store.
+
+    policy: registered policy name (dp, dp3, equibot, ...); data: store path (zarr, the
+    diffusion_policy layout); out: run directory; steps / minutes: training length (at least one;
+    with both, whichever ends first); preset: policy sizes (default = the paper's, cpu = the small
+    CPU preset, tiny = test sizes); set: policy-config overrides ``key=value`` (JSON values;
+    nested fields with dots, e.g. ``unet.down_dims=[64,128,256]``); resume: continue the run in
+    ``out`` exactly (its saved policy config is used); eval_*: periodic rollouts of the EMA policy
+    (eval_task defaults to the store's task).
+    """
+
+    policy: str
+    data: Path
+    out: Path
+    steps: int | None = None
+    minutes: float | None = None
+    batch_size: int = 64
+    preset: str = "default"
+    set: tuple[str, ...] = ()
+    resume: bool = False
+    device: str = "auto"
+    seed: int = 0
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    warmup: int = 500
+    grad_clip: float | None = 1.0
+    ema: bool = True
+    ckpt_every: int = 1000
+    log_every: int = 50
+    num_workers: int = 0
+    tensorboard: bool = False
+    progress: bool = True
+    eval_every: int = 0
+    eval_task: str | None = None
+    eval_settings: tuple[str, ...] = ("canonical",)
+    eval_episodes: int = 10
+    eval_workers: int = 1
+
+    def __post_init__(self) -> None:
+        self.data, self.out = Path(self.data), Path(self.out)
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset={self.preset!r} must be one of {PRESETS}")
+        for item in self.set:
+            if "=" not in item:
+                raise ValueError(f"set: {item!r} must be key=value")
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def build_policy_config(
+    name: str, preset: str = "default", overrides: tuple[str, ...] = ()
+) -> PolicyConfig:
+    """The config of policy ``name`` at ``preset`` with ``key=value`` overrides applied."""
+    cls = config_class(name)
+    if preset == "default":
+        base = cls()
+    elif hasattr(cls, preset):
+        base = getattr(cls, preset)()
+    else:
+        raise ValueError(f"policy {name!r} has no preset {preset!r}")
+    doc = config_to_dict(base)
+    for item in overrides:
+        key, _, value = item.partition("=")
+        node = doc
+        *parents, leaf = key.strip().split(".")
+        for p in parents:
+            if not isinstance(node.get(p), dict):
+                raise ValueError(f"set: {key!r}: {p!r} is not a nested config of {name!r}")
+            node = node[p]
+        if leaf not in node:
+            raise ValueError(f"set: {name!r} config has no field {key!r}")
+        node[leaf] = _parse_value(value)
+    return config_from_dict(cls, doc)
+
+
+def build_dataset(store: ReplayStore, config: PolicyConfig) -> torch.utils.data.Dataset:
+    """The dataset a policy trains on, built from its config's window and keys."""
+    kind = policy_class(config.name).dataset_kind
+    if kind == "sequence":
+        return SequenceDataset(
+            store,
+            n_obs_steps=config.n_obs_steps,
+            horizon=config.horizon,
+            n_action_steps=config.n_action_steps,
+            obs_keys=config.obs_keys,
+            needed_by=config.name,
+        )
+    if kind == "keyframe":
+        return KeyframeDataset(store, obs_keys=config.obs_keys, needed_by=config.name)
+    raise ValueError(f"policy {config.name!r} has unknown dataset_kind={kind!r}")
+
+
+def _make_eval_fn(args: Args, task: str, n_points: int | None):
+    # The trainer is below the evaluator in the layer order: it only receives this callable.
+    from equimanip.eval import evaluate
+
+    def eval_fn(policy, step):
+        res = evaluate(
+            policy,
+            task,
+            settings=args.eval_settings,
+            episodes=args.eval_episodes,
+            workers=args.eval_workers,
+            n_points=n_points,
+            progress=False,
+            out_dir=args.out / "evals" / f"step_{step:08d}",
+        )
+        return {f"{s}/success": r["success_rate"] for s, r in res["settings"].items()}
+
+    return eval_fn
+
+
+def main(args: Args) -> int:
+    """Train; returns 0 on success."""
+    saved = args.out / "policy.json"
+    if args.resume and saved.is_file():
+        doc = json.loads(saved.read_text())
+        name = doc.get("name")
+        if name != args.policy:
+            raise ValueError(
+                f"resume: run {str(args.out)!r} trained policy {name!r}, not {args.policy!r}"
+            )
+        config = config_from_dict(config_class(name), doc["config"])
+    else:
+        config = build_policy_config(args.policy, args.preset, args.set)
+    store = ReplayStore.open(args.data)
+    dataset = build_dataset(store, config)
+    torch.manual_seed(args.seed)
+    policy = make_policy(config)
+    policy.fit_normalizer(dataset)  # on resume, the checkpoint's statistics replace these
+
+    attrs = dict(getattr(store, "attrs", {}) or {})
+    n_points = attrs.get("n_points")
+    task = args.eval_task or attrs.get("task")
+    eval_fn = None
+    if args.eval_every > 0:
+        if not task or task == "multi":
+            raise ValueError(
+                f"eval_every={args.eval_every} needs eval_task (the store's task is {task!r})"
+            )
+        eval_fn = _make_eval_fn(args, task, n_points)
+    cfg = TrainConfig(
+        steps=args.steps,
+        minutes=args.minutes,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        warmup=args.warmup,
+        grad_clip=args.grad_clip,
+        ema=args.ema,
+        ckpt_every=args.ckpt_every,
+        log_every=args.log_every,
+        seed=args.seed,
+        num_workers=args.num_workers,
+        device=args.device,
+        tensorboard=args.tensorboard,
+        progress=args.progress,
+        eval_every=args.eval_every,
+        eval_task=task,
+        eval_settings=args.eval_settings,
+        eval_episodes=args.eval_episodes,
+        eval_workers=args.eval_workers,
+    )
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "data.json").write_text(
+        json.dumps(
+            {
+                "data": str(args.data),
+                "episodes": store.n_episodes,
+                "samples": len(dataset),
+                "task": attrs.get("task"),
+                "setting": attrs.get("setting"),
+                "n_points": n_points,
+            },
+            indent=1,
+        )
+    )
+    n_params = sum(p.numel() for p in policy.parameters())
+    main_rank = os.environ.get("RANK", "0") == "0"
+    if main_rank:
+        print(
+            f"train: {config.name} ({n_params:,} parameters) on {len(dataset)} samples from "
+            f"{store.n_episodes} episodes -> {str(args.out)!r}",
+            file=sys.stderr,
+        )
+    res = train(policy, dataset, cfg, args.out, resume=args.resume, eval_fn=eval_fn)
+    if main_rank:
+        loss = "n/a" if res.final_loss is None else f"{res.final_loss:.4g}"
+        print(
+            f"train: {res.steps} steps in {res.elapsed_s:.0f} s, final loss {loss}; policy "
+            f"saved to {str(args.out / 'policy')!r}",
+            file=sys.stderr,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    import tyro
+
+    raise SystemExit(main(tyro.cli(Args)))

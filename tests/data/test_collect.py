@@ -1,0 +1,191 @@
+"""`equimanip collect`: layout of the written store, append, interruption, failed episodes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from equimanip.data import collect as collect_mod
+from equimanip.data.collect import Args, main
+from equimanip.data.store import ReplayStore
+
+TASK = "pick_place"
+
+
+def _args(out: Path, **kw) -> Args:
+    base = dict(task=TASK, episodes=2, out=out, n_points=64, wrist_rgb=False, progress=False)
+    base.update(kw)
+    return Args(**base)
+
+
+@pytest.fixture(scope="module")
+def store2(tmp_path_factory) -> Path:
+    """Two real expert episodes (with wrist RGB), collected once for the module."""
+    out = tmp_path_factory.mktemp("collect") / "demo.zarr"
+    assert main(_args(out, wrist_rgb=True)) == 0
+    return out
+
+
+def test_layout_keys_shapes_dtypes(store2: Path) -> None:
+    assert (store2 / ".zgroup").exists()  # zarr_format=2: readable by zarr 2
+    root = zarr.open_group(str(store2), mode="r")
+    ends = np.asarray(root["meta/episode_ends"][:])
+    assert ends.dtype == np.int64 and ends.shape == (2,) and 0 < ends[0] < ends[1]
+    t = int(ends[-1])
+    expect = {
+        "point_cloud": ((t, 64, 3), np.float32),
+        "agent_pos": ((t, 13), np.float32),
+        "action": ((t, 10), np.float32),
+        "wrist_rgb": ((t, 84, 84, 3), np.uint8),
+    }
+    n_state = root["data/state"].shape[1]
+    assert n_state % 7 == 0 and n_state >= 7  # per object: position + quaternion
+    expect["state"] = ((t, n_state), np.float32)
+    assert sorted(root["data"].array_keys()) == sorted(expect)
+    for key, (shape, dtype) in expect.items():
+        arr = root[f"data/{key}"]
+        assert arr.shape == shape and arr.dtype == dtype, (key, arr.shape, arr.dtype)
+    instr = np.asarray(root["meta/instructions"][:]).tolist()
+    assert len(instr) == 2 and all("bin" in s for s in instr), instr
+    kf = np.asarray(root["meta/keyframes"][:])
+    assert kf.dtype == np.int64 and kf.size >= 4 and np.all(np.diff(kf) > 0) and kf[-1] < t
+    attrs = json.loads((store2 / "meta" / "attrs.json").read_text())
+    assert attrs["task"] == TASK and attrs["setting"] == "canonical"
+    assert attrs["seeds"] == [0, 1] and attrs["n_points"] == 64
+    assert len(attrs["keyframe_names"]) == 2 and "grasp" in attrs["keyframe_names"][0]
+    assert np.asarray(attrs["scene_transforms"]).shape == (2, 4, 4)
+    assert "equimanip_version" in attrs
+    # finger command is +-1, rotation 6-D columns are unit vectors
+    act = np.asarray(root["data/action"][:])
+    np.testing.assert_array_equal(np.sort(np.unique(act[:, 9])), np.array([-1, 1], np.float32))
+    np.testing.assert_allclose(np.linalg.norm(act[:, 3:6], axis=1), 1.0, atol=1e-5)
+    # no temporary directory is left beside the store
+    assert sorted(p.name for p in store2.parent.iterdir()) == ["demo.zarr"]
+
+
+def test_step_t_holds_observation_before_action_t(store2: Path) -> None:
+    from equimanip.envs import make
+
+    st = ReplayStore.open(store2)
+    env = make(TASK, seed=0, obs_mode="state")
+    obs, _ = env.reset(seed=1)
+    ep = st.episode(1)
+    np.testing.assert_allclose(ep["agent_pos"][0], obs["agent_pos"], atol=1e-6)
+    obs, *_ = env.step(ep["action"][0].astype(np.float64))
+    np.testing.assert_allclose(ep["agent_pos"][1], obs["agent_pos"], atol=1e-5)
+    env.close()
+
+
+def test_append_keeps_old_episodes_and_skips_their_seeds(store2: Path, tmp_path: Path) -> None:
+    import shutil
+
+    out = tmp_path / "a.zarr"
+    shutil.copytree(store2, out)
+    before = ReplayStore.open(out)
+    old = {k: before[k].copy() for k in ("action", "agent_pos", "point_cloud")}
+    assert main(_args(out, episodes=1, append=True, wrist_rgb=True)) == 0
+    after = ReplayStore.open(out)
+    assert after.n_episodes == 3
+    np.testing.assert_array_equal(after.episode_ends[:2], before.episode_ends)
+    n = before.n_steps
+    for k, v in old.items():
+        np.testing.assert_array_equal(after[k][:n], v)
+    assert after.attrs["seeds"] == [0, 1, 2]  # seeds 0 and 1 were already there
+    assert len(after.instructions) == 3 and len(after.attrs["keyframe_names"]) == 3
+    assert after.keyframes(2).size >= 4
+
+
+def _fake_episode(env, seed, *, noise=0.0):
+    """A stand-in for the expert rollout: 3 steps, fails on odd seeds."""
+    if seed % 2:
+        return None
+    t = 3
+    arrays = {
+        "point_cloud": np.full((t, 64, 3), seed, np.float32),
+        "agent_pos": np.full((t, 13), seed, np.float32),
+        "action": np.full((t, 10), seed, np.float32),
+        "state": np.full((t, 14), seed, np.float32),
+    }
+    info = {
+        "instruction": f"fake {seed}",
+        "keyframes": np.array([1], np.int64),
+        "keyframe_names": ["grasp"],
+        "transform": np.eye(4).tolist(),
+    }
+    return arrays, info
+
+
+def test_failed_episodes_are_never_written(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(collect_mod, "collect_episode", _fake_episode)
+    out = tmp_path / "f.zarr"
+    assert main(_args(out, episodes=3, max_attempts_factor=2.0)) == 0
+    st = ReplayStore.open(out)
+    assert st.attrs["seeds"] == [0, 2, 4] and st.n_episodes == 3
+    np.testing.assert_array_equal(np.unique(st["action"]), np.array([0, 2, 4], np.float32))
+    # too few successes within the attempts: what succeeded is written, exit code 1
+    out2 = tmp_path / "g.zarr"
+    assert main(_args(out2, episodes=3, max_attempts_factor=1.0)) == 1
+    assert ReplayStore.open(out2).attrs["seeds"] == [0, 2]
+
+
+@pytest.mark.parametrize("where", ["collecting", "writing", "swapping"])
+def test_interrupted_append_leaves_store_intact(tmp_path: Path, monkeypatch, where) -> None:
+    from equimanip.data import store as store_mod
+
+    monkeypatch.setattr(collect_mod, "collect_episode", _fake_episode)
+    out = tmp_path / "s.zarr"
+    assert main(_args(out, episodes=2)) == 0
+    files = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+    class Crash(Exception):
+        pass
+
+    if where == "collecting":
+
+        def crash_episode(env, seed, *, noise=0.0):
+            if seed >= 6:
+                raise Crash("simulated crash during an episode")
+            return _fake_episode(env, seed)
+
+        monkeypatch.setattr(collect_mod, "collect_episode", crash_episode)
+    elif where == "writing":
+        real = store_mod._write_dir
+
+        def crash_write(path, data, *a):
+            real(path, {k: v for k, v in list(data.items())[:1]}, *a)  # half of the arrays
+            raise Crash("simulated crash while writing the new store")
+
+        monkeypatch.setattr(store_mod, "_write_dir", crash_write)
+    else:
+
+        def crash_swap(tmp, dst):
+            raise Crash("simulated crash before the rename swap")
+
+        monkeypatch.setattr(store_mod, "replace_dir", crash_swap)
+    with pytest.raises(Crash):
+        main(_args(out, episodes=3, append=True))
+    monkeypatch.undo()
+    now = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert now.keys() == files.keys()
+    for k in files:
+        assert now[k] == files[k], k
+    st = ReplayStore.open(out)
+    assert st.n_episodes == 2 and st.attrs["seeds"] == [0, 2]
+
+
+def test_bad_inputs(tmp_path: Path, store2: Path) -> None:
+    with pytest.raises(ValueError, match="task must be one of"):
+        main(_args(tmp_path / "x.zarr", task="no_such_task"))
+    with pytest.raises(ValueError, match="setting must be one of"):
+        main(_args(tmp_path / "x.zarr", setting="se4"))
+    with pytest.raises(ValueError, match="episodes must be >= 1"):
+        _args(tmp_path / "x.zarr", episodes=0)
+    with pytest.raises(ValueError, match="noise"):
+        _args(tmp_path / "x.zarr", noise=-1.0)
+    with pytest.raises(ValueError, match="exists; pass append"):
+        main(_args(store2))
+    assert not (tmp_path / "x.zarr").exists()

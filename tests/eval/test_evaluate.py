@@ -1,0 +1,111 @@
+import json
+
+import pytest
+import torch
+from _eval_fakes import LineEnv, ScriptedPolicy
+
+from equimanip.eval import EVAL_SEED_OFFSET, evaluate, markdown_table, wilson_interval
+
+
+@pytest.mark.parametrize(
+    "k, n, low, high",
+    [
+        (0, 10, 0.0, 0.2775),
+        (5, 10, 0.2366, 0.7634),
+        (8, 10, 0.4902, 0.9433),
+        (10, 10, 0.7225, 1.0),
+        (1, 1, 0.2065, 1.0),
+        (50, 100, 0.4038, 0.5962),
+    ],
+)
+def test_wilson_known_values(k, n, low, high):
+    torch.testing.assert_close(wilson_interval(k, n), (low, high), rtol=0, atol=5e-4)
+
+
+def test_wilson_bad_input():
+    with pytest.raises(ValueError, match="n=0"):
+        wilson_interval(0, 0)
+    with pytest.raises(ValueError, match="successes=11"):
+        wilson_interval(11, 10)
+
+
+def test_evaluate_writes_results_table_chart(tmp_path):
+    res = evaluate(
+        ScriptedPolicy(),
+        "line",
+        settings=("canonical", "se3"),
+        episodes=10,
+        make_env=LineEnv,
+        out_dir=tmp_path,
+        gifs=1,
+        progress=False,
+    )
+    assert res["seed_offset"] == EVAL_SEED_OFFSET
+    for s in ("canonical", "se3"):
+        r = res["settings"][s]
+        assert [e["seed"] for e in r["results"]] == list(range(10_000, 10_010))
+        # even seeds: goal +3 reached at step 5 (chunks of 2 actions from x = 0, 1, 2); odd: never
+        assert r["successes"] == 5
+        assert [e["steps"] for e in r["results"]][:2] == [5, 6]
+        torch.testing.assert_close((r["ci_low"], r["ci_high"]), (0.2366, 0.7634), rtol=0, atol=5e-4)
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["settings"]["se3"]["successes"] == 5
+    table = (tmp_path / "results.md").read_text()
+    assert "| canonical | 50% (5/10) | 24–76% | 10 | 5.5 |" in table
+    assert table == markdown_table(res)
+    png = (tmp_path / "success_rate.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
+    gif = (tmp_path / "gifs" / "canonical_10000.gif").read_bytes()
+    assert gif[:6] == b"GIF89a"
+    assert not (tmp_path / "gifs" / "canonical_10001.gif").exists()
+
+
+def test_evaluate_two_workers_matches_one(tmp_path):
+    one = evaluate(
+        ScriptedPolicy(),
+        "line",
+        settings=("canonical",),
+        episodes=6,
+        make_env=LineEnv,
+        progress=False,
+        seed_offset=20_001,
+    )
+    two = evaluate(
+        ScriptedPolicy(),
+        "line",
+        settings=("canonical",),
+        episodes=6,
+        make_env=LineEnv,
+        progress=False,
+        seed_offset=20_001,
+        workers=2,
+    )
+
+    def strip(r):
+        return [
+            (e["seed"], e["success"], e["steps"]) for e in r["settings"]["canonical"]["results"]
+        ]
+
+    assert strip(one) == strip(two)
+    assert one["settings"]["canonical"]["successes"] == 3
+
+
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (dict(episodes=0), "episodes=0"),
+        (dict(workers=0), "workers=0"),
+        (dict(settings=()), "settings is empty"),
+        (dict(seed_offset=-1), "seed_offset=-1"),
+    ],
+)
+def test_evaluate_bad_input(kw, msg):
+    base = dict(settings=("canonical",), episodes=2, make_env=LineEnv, progress=False)
+    base.update(kw)
+    with pytest.raises(ValueError, match=msg):
+        evaluate(ScriptedPolicy(), "line", **base)
+
+
+def test_evaluate_rejects_unknown_path(tmp_path):
+    with pytest.raises(ValueError, match="neither a run directory"):
+        evaluate(tmp_path, "line", make_env=LineEnv, progress=False)

@@ -1,0 +1,141 @@
+"""SO2Convolution (eSCN): edge-frame axis, roll invariance, SO(3) equivariance, bad input."""
+
+import pytest
+import torch
+
+from equimanip.geometry import axis_angle_to_matrix, random_rotation_matrix
+from equimanip.nn._so2_conv import SO2Convolution, edge_frame, edge_rotation
+from equimanip.reps import order_of_row, spherical_harmonics
+from equimanip.testing import SH, Invariant, Vector, assert_equivariant
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():  # tiny tensors: threads only add contention on the shared 2-core machine
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _edges(seed=0, e=24, lmax=3, c=4, edge_dim=5, zero_edge=True):
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(e, (lmax + 1) ** 2, c, generator=gen, dtype=torch.float64)
+    v = torch.randn(e, 3, generator=gen, dtype=torch.float64)
+    v[1] = torch.tensor([0.0, -2.0, 0.0])  # antiparallel to the frame axis
+    v[2] = torch.tensor([3.0, 0.0, 0.0])  # along the helper axis switch
+    if zero_edge:
+        v[0] = 0.0  # a point and itself
+    ef = torch.randn(e, edge_dim, generator=gen, dtype=torch.float64)
+    return x, v, ef
+
+
+def test_edge_rotation_maps_edge_to_the_m0_axis():
+    _, v, _ = _edges(zero_edge=False)
+    r = edge_rotation(v)
+    torch.testing.assert_close(r @ r.transpose(-1, -2), torch.eye(3, dtype=v.dtype).expand_as(r))
+    torch.testing.assert_close(torch.linalg.det(r), torch.ones(len(v), dtype=v.dtype))
+    u = r @ (v / v.norm(dim=-1, keepdim=True)).unsqueeze(-1)
+    y = spherical_harmonics(4, u.squeeze(-1))  # harmonics of the rotated edge direction
+    nonzero_m = y[:, order_of_row(4) != 0]
+    torch.testing.assert_close(nonzero_m, torch.zeros_like(nonzero_m))  # only m = 0 survives
+    assert y[:, order_of_row(4) == 0].abs().min() > 0.1
+
+
+@pytest.mark.parametrize("mmax", [0, 2, 3])
+def test_roll_invariance(mmax):
+    x, v, ef = _edges(1)
+    conv = SO2Convolution(3, mmax, 4, 3, 5, extra_m0_out=2).double()
+    out, extra = conv(x, v, ef)
+    theta = torch.rand(len(v), generator=torch.Generator().manual_seed(2), dtype=v.dtype) * 6.3
+    roll = axis_angle_to_matrix(torch.stack([0 * theta, theta, 0 * theta], -1))
+    out_r, extra_r = conv(x, v, ef, edge_frame(3, v, roll @ edge_rotation(v)))
+    torch.testing.assert_close(out_r, out, atol=1e-12, rtol=0)
+    torch.testing.assert_close(extra_r, extra, atol=1e-12, rtol=0)
+    out_rr = conv(x, v, ef, edge_frame(3, v, roll @ roll @ edge_rotation(v)))[0]
+    torch.testing.assert_close(out_rr, out, atol=1e-12, rtol=0)
+
+
+def test_roll_matters_for_a_non_so2_mixing():
+    """Negative control: independent weights for +m and -m are not roll-invariant."""
+    x, v, ef = _edges(3, lmax=2)
+    conv = SO2Convolution(2, 2, 4, 3, 5).double()
+    with torch.no_grad():  # break the complex structure: W1 on x- differs from W1 on x+
+        conv.mix = _broken_mix(conv)
+    theta = torch.full((len(v),), 0.7, dtype=v.dtype)
+    roll = axis_angle_to_matrix(torch.stack([0 * theta, theta, 0 * theta], -1))
+    a = conv(x, v, ef)
+    b = conv(x, v, ef, edge_frame(2, v, roll @ edge_rotation(v)))
+    assert (a - b).abs().max() > 1e-3
+
+
+def _broken_mix(conv):
+    orig = conv.mix
+
+    def mix(x, edge_feat):
+        y, extra = orig(x, edge_feat)
+        scale = torch.ones(y.shape[-2], 1, dtype=y.dtype)
+        scale[conv.n_l[0] + conv.n_l[1] :] = 2.0  # -1 rows scaled differently from +1 rows
+        return y * scale, extra
+
+    return mix
+
+
+@pytest.mark.parametrize("mmax", [1, 2, 3])
+def test_so3_equivariant(mmax):
+    x, v, ef = _edges(4)
+    conv = SO2Convolution(3, mmax, 4, 3, 5, extra_m0_out=2)
+    assert_equivariant(
+        conv, (x, v, ef), (SH(3), Vector(), Invariant()), (SH(3), Invariant()), group="so3"
+    )
+
+
+def test_wrong_axis_breaks_equivariance():
+    """Negative control: a frame that maps edges to +z (not the m = 0 axis) is not equivariant."""
+    x, v, ef = _edges(5, lmax=2, zero_edge=False)
+    conv = SO2Convolution(2, 1, 4, 3, 5).double()
+    to_z = axis_angle_to_matrix(torch.tensor([torch.pi / 2, 0.0, 0.0], dtype=v.dtype))  # y -> z
+
+    def f(x, v, ef):
+        return conv(x, v, ef, edge_frame(2, v, to_z @ edge_rotation(v)))
+
+    with pytest.raises(AssertionError, match="not equivariant"):
+        assert_equivariant(
+            f,
+            (x, v, ef),
+            (SH(2), Vector(), Invariant()),
+            SH(2),
+            group="so3",
+            dtypes=(torch.float64,),
+            n_elements=3,
+        )
+
+
+def test_zero_length_edge_message_is_invariant():
+    x, v, ef = _edges(6, lmax=2)
+    conv = SO2Convolution(2, 2, 4, 3, 5).double()
+    out = conv(x, v, ef)
+    rot = random_rotation_matrix(generator=torch.Generator().manual_seed(0), dtype=v.dtype)
+    from equimanip.reps import wigner_D
+
+    d = wigner_D(2, rot)
+    out_g = conv(d @ x, v @ rot.T, ef)
+    torch.testing.assert_close(out_g[0], out[0])  # l = 0 only: unchanged
+    torch.testing.assert_close(out[0, 1:], torch.zeros_like(out[0, 1:]))
+
+
+def test_bad_input():
+    x, v, ef = _edges(7)
+    conv = SO2Convolution(3, 2, 4, 3, 5)
+    with pytest.raises(ValueError, match=r"x must have shape \(\.\.\., E, 16, 4\) for lmax=3"):
+        conv(x[:, :9].float(), v.float(), ef.float())  # lmax mismatch
+    with pytest.raises(ValueError, match="edge_feat must have shape"):
+        conv(x.float(), v.float(), ef[:, :2].float())
+    bad = v.float().clone()
+    bad[3, 0] = float("nan")
+    with pytest.raises(ValueError, match="edge_vec contains NaN"):
+        conv(x.float(), bad, ef.float())
+    with pytest.raises(ValueError, match="mmax=4"):
+        SO2Convolution(3, 4, 4, 3, 5)
+    with pytest.raises(ValueError, match="c_in=0"):
+        SO2Convolution(3, 2, 0, 3, 5)
+    assert repr(SO2Convolution(3, 2, 4, 3, 5)).splitlines()[1].strip().startswith("lmax=3, mmax=2")

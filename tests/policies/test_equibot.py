@@ -1,0 +1,331 @@
+"""EquiBot: SIM(3) equivariance of the encoder, the denoiser and the whole sampler; bad input."""
+
+import pytest
+import torch
+
+from equimanip.geometry import random_rotation_matrix
+from equimanip.policies import load_policy, make_policy, save_policy
+from equimanip.policies.equibot import (
+    ACTION_COMPONENTS,
+    AGENT_POS_COMPONENTS,
+    EquiBotConfig,
+    SIM3Encoder,
+    VecConditionalUnet1d,
+    equibot_preset,
+)
+from equimanip.policies.equibot.canon import canonicalize, decanonicalize
+from equimanip.testing import (
+    Action,
+    AgentPos,
+    Custom,
+    Invariant,
+    Point,
+    PointCloud,
+    VectorFeature,
+    assert_equivariant,
+)
+
+B, T, N, H = 2, 2, 24, 8
+SIM3 = dict(group="sim3", scale_range=(0.25, 4.0), translation_range=2.0, n_elements=8)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # 2 shared cores: oneDNN spin-waits with 2 threads under load (measured 28x slower convs)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _tiny(**kw) -> EquiBotConfig:
+    return EquiBotConfig.tiny(horizon=H, **kw)
+
+
+def _batch(b=B, seed=0, dtype=torch.float64):
+    gen = torch.Generator().manual_seed(seed)
+    pc = torch.randn(b, T, N, 3, generator=gen, dtype=dtype) * 0.2 + torch.tensor([0.5, 0, 0.1])
+    rot = random_rotation_matrix(b, T, generator=gen, dtype=dtype)
+    agent = torch.cat(
+        [
+            torch.randn(b, T, 3, generator=gen, dtype=dtype) * 0.1 + 0.4,
+            rot.reshape(b, T, 9),
+            torch.rand(b, T, 1, generator=gen, dtype=dtype),
+        ],
+        -1,
+    )
+    ra = random_rotation_matrix(b, H, generator=gen, dtype=dtype)
+    act = torch.cat(
+        [
+            torch.randn(b, H, 3, generator=gen, dtype=dtype) * 0.1 + 0.4,
+            ra[..., :, 0],
+            ra[..., :, 1],
+            torch.randn(b, H, 1, generator=gen, dtype=dtype).sign(),
+        ],
+        -1,
+    )
+    return {"obs/point_cloud": pc, "obs/agent_pos": agent, "action": act}
+
+
+def _fitted(cfg=None, seed=0):
+    torch.manual_seed(seed)
+    pol = make_policy(cfg or _tiny())
+    data = _batch(b=4, seed=99)
+    pol.fit_normalizer(
+        {
+            "point_cloud": data["obs/point_cloud"].flatten(0, 1),
+            "agent_pos": data["obs/agent_pos"].flatten(0, 1),
+            "action": data["action"][:, :T].flatten(0, 1),
+        }
+    )
+    return pol.double().eval()
+
+
+def _rot_vectors_of(n_vec):
+    """A canonical flat (b, h, 3 n_vec + k): vectors rotate with R only (no t, no s)."""
+
+    def apply(g, x):
+        v = x[..., : 3 * n_vec].unflatten(-1, (n_vec, 3))
+        v = torch.einsum("ij,...kj->...ki", g.rotation.to(x.dtype), v)
+        return torch.cat([v.flatten(-2), x[..., 3 * n_vec :]], dim=-1)
+
+    return Custom(apply)
+
+
+# ------------------------------------------------------------------ encoder
+def test_encoder_centroid_scale_latents_transform():
+    torch.manual_seed(0)
+    enc = SIM3Encoder(hidden=8, latent=4, layers=2, k=8).double()
+    pc = _batch()["obs/point_cloud"][:, -1]  # (b, n, 3)
+    enc.fit_reference(pc)
+
+    def f(points):
+        out = enc.to(points.dtype)(points)
+        return out.centroid, out.scale, out.equivariant, out.invariant
+
+    scaled = Custom(lambda g, x: g.scale.to(x.dtype) * x)
+    assert_equivariant(
+        f, (pc,), PointCloud(), (Point(), scaled, VectorFeature(), Invariant()), **SIM3
+    )
+
+
+def test_encoder_scale_is_relative_to_reference():
+    enc = SIM3Encoder(hidden=4, latent=2, layers=1, k=4).double()
+    pc = _batch()["obs/point_cloud"][:, -1]
+    ref = enc.fit_reference(pc)
+    spread = (pc - pc.mean(1, keepdim=True)).norm(dim=-1).mean(1)
+    torch.testing.assert_close(enc(pc).scale, spread / ref)
+    torch.testing.assert_close(enc(3.0 * pc).scale, 3.0 * spread / ref)
+    assert "ref_size" in enc.state_dict()
+
+
+# ------------------------------------------------------------------ canonicalisation table
+def test_canonicalize_round_trip_and_table():
+    data = _batch()
+    c, s = torch.randn(B, 3, dtype=torch.float64), torch.rand(B, dtype=torch.float64) + 0.5
+    for x, table in (
+        (data["action"], ACTION_COMPONENTS),
+        (data["obs/agent_pos"], AGENT_POS_COMPONENTS),
+    ):
+        vec, sca = canonicalize(x, table, c, s)
+        y = decanonicalize(vec, sca, table, x.shape[-1], c, s)
+        named = sorted(i for comp in table for i in comp.index)
+        torch.testing.assert_close(y[..., named], x[..., named])
+    kinds = {comp.name: comp.kind for comp in AGENT_POS_COMPONENTS + ACTION_COMPONENTS}
+    assert kinds["gripper_position"] == "position" and kinds["finger_opening"] == "scalar"
+    assert kinds["target_axis_x"] == "direction"
+
+
+# ------------------------------------------------------------------ U-Net and denoiser
+def test_vector_unet_so3():
+    torch.manual_seed(0)
+    net = VecConditionalUnet1d(
+        vec_in=3,
+        scalar_in=1,
+        cond_dim=6,
+        cond_vec=5,
+        widths=(8, 16),
+        scalar_widths=(8, 8),
+        kernel=3,
+    )
+    g = torch.Generator().manual_seed(1)
+    v = torch.randn(B, 3, 3, H, generator=g, dtype=torch.float64)
+    s = torch.randn(B, 1, H, generator=g, dtype=torch.float64)
+    cond = torch.randn(B, 6, generator=g, dtype=torch.float64)
+    cv = torch.randn(B, 5, 3, generator=g, dtype=torch.float64)
+    temporal = Custom(lambda g, x: torch.einsum("ij,bcjt->bcit", g.rotation.to(x.dtype), x))
+    assert_equivariant(
+        net,
+        (v, s, cond, cv),
+        (temporal, Invariant(), Invariant(), VectorFeature()),
+        (temporal, Invariant()),
+        group="so3",
+        n_elements=8,
+    )
+
+
+@pytest.mark.parametrize("options", [{}, {"encode_all_frames": False, "encoder_points": 12}])
+def test_denoiser_sim3_float64(options):
+    """Noise prediction given world observations and a noisy canonical action: the canonical
+    action rotates with R only, the observations move by the whole g (scale in [0.25, 4])."""
+    pol = _fitted(_tiny(**options))
+    data = _batch()
+    x = torch.randn(B, H, 10, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    steps = torch.tensor([3, 71])
+
+    def eps(pc, agent, x):
+        return pol.predict_noise({"point_cloud": pc, "agent_pos": agent}, x, steps)
+
+    assert_equivariant(
+        eps,
+        (data["obs/point_cloud"], data["obs/agent_pos"], x),
+        (PointCloud(), AgentPos(), _rot_vectors_of(3)),
+        _rot_vectors_of(3),
+        dtypes=(torch.float64,),
+        tol=1e-9,
+        **SIM3,
+    )
+
+
+@pytest.mark.parametrize("kind,steps", [("ddim", 8), ("ddpm", 100)])
+def test_predict_action_same_seed_is_sim3_equivariant_float32(kind, steps):
+    from equimanip.policies.components import SchedulerConfig
+
+    sched = SchedulerConfig(kind=kind, num_train_timesteps=100, num_inference_steps=steps)
+    pol = _fitted(_tiny(scheduler=sched)).float()
+    data = _batch(dtype=torch.float32)
+
+    def act(pc, agent):
+        gen = torch.Generator().manual_seed(7)  # the same noise seed for obs and g·obs
+        return pol.predict_action({"obs/point_cloud": pc, "obs/agent_pos": agent}, gen)
+
+    n = 4 if kind == "ddim" else 2
+    assert_equivariant(
+        act,
+        (data["obs/point_cloud"].float(), data["obs/agent_pos"].float()),
+        (PointCloud(), AgentPos()),
+        Action(),
+        dtypes=(torch.float32,),
+        tol=1e-5,
+        **{**SIM3, "n_elements": n},
+    )
+
+
+def test_noise_in_world_axes_breaks_the_same_seed_check(monkeypatch):
+    """Without the gripper frame Q the same seed gives unrotated noise: the check must fail."""
+    pol = _fitted().float()
+    cond = pol.condition
+
+    def world_axes(obs):
+        out = cond(obs)
+        out["frame"] = torch.eye(3, dtype=out["frame"].dtype).expand_as(out["frame"])
+        return out
+
+    monkeypatch.setattr(pol, "condition", world_axes)
+    data = _batch(dtype=torch.float32)
+
+    def act(pc, agent):
+        gen = torch.Generator().manual_seed(7)
+        return pol.predict_action({"obs/point_cloud": pc, "obs/agent_pos": agent}, gen)
+
+    with pytest.raises(AssertionError, match="not equivariant"):
+        assert_equivariant(act, (data["obs/point_cloud"], data["obs/agent_pos"]),
+                           (PointCloud(), AgentPos()), Action(), dtypes=(torch.float32,),
+                           **{**SIM3, "n_elements": 2})
+
+
+def test_predict_action_shape_and_seed():
+    pol = _fitted().float()
+    obs = {k: v.float() for k, v in _batch().items() if k.startswith("obs/")}
+    a1 = pol.predict_action(obs, torch.Generator().manual_seed(0))
+    a2 = pol.predict_action(obs, torch.Generator().manual_seed(0))
+    a3 = pol.predict_action(obs, torch.Generator().manual_seed(1))
+    assert a1.shape == (B, H, 10) and a1.dtype == torch.float32
+    torch.testing.assert_close(a1, a2)
+    assert float((a1 - a3).abs().max()) > 1e-3
+
+
+# ------------------------------------------------------------------ training
+def test_loss_backward_and_single_batch_overfit():
+    pol = _fitted().float().train()
+    batch = {k: v.float() for k, v in _batch(seed=5).items()}
+    opt = torch.optim.Adam(pol.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(60):
+        torch.manual_seed(0)  # the same noise and steps every time: a fixed regression target
+        loss, metrics = pol.compute_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(metrics["loss"])
+    assert all(p.grad is not None for p in pol.unet.parameters())
+    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
+    assert last < 0.2 * first, (first, last)
+
+
+def test_save_load_round_trip(tmp_path):
+    pol = _fitted().float()
+    save_policy(pol, tmp_path / "ckpt")
+    back = load_policy(tmp_path / "ckpt", name="equibot")
+    obs = {k: v.float() for k, v in _batch().items() if k.startswith("obs/")}
+    torch.testing.assert_close(
+        back.predict_action(obs, torch.Generator().manual_seed(0)),
+        pol.predict_action(obs, torch.Generator().manual_seed(0)),
+    )
+    assert float(back.encoder.ref_size) == float(pol.encoder.ref_size)
+
+
+# ------------------------------------------------------------------ bad input, config
+def _obs(**over):
+    obs = {k: v for k, v in _batch().items() if k.startswith("obs/")}
+    obs.update(over)
+    return obs
+
+
+def test_bad_input_raises_before_the_network(monkeypatch):
+    pol = _fitted()
+    calls = []
+    monkeypatch.setattr(pol.encoder.edge, "forward", lambda x: calls.append(1) or x)
+    pc = _batch()["obs/point_cloud"]
+    same = pc.clone()
+    same[1, 0] = same[1, 0, :1].expand(N, 3)  # an all-identical cloud: scale 0
+    with pytest.raises(ValueError, match="degenerate"):
+        pol.predict_action(_obs(**{"obs/point_cloud": same}))
+    with pytest.raises(ValueError, match="fewer than k"):
+        pol.predict_action(_obs(**{"obs/point_cloud": pc[:, :, :5]}))
+    nan = pc.clone()
+    nan[0, 1, 3, 2] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        pol.predict_action(_obs(**{"obs/point_cloud": nan}))
+    agent = _batch()["obs/agent_pos"].clone()
+    agent[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="agent_pos"):
+        pol.predict_action(_obs(**{"obs/agent_pos": agent}))
+    with pytest.raises(ValueError, match="point_cloud"):
+        pol.predict_action({"obs/agent_pos": agent})
+    assert calls == []
+
+
+def test_unfitted_policy_raises():
+    pol = make_policy(_tiny())
+    with pytest.raises(ValueError, match="ref_size|fit"):
+        pol.predict_action({k: v.float() for k, v in _obs().items()})
+
+
+def test_config_presets_and_invariants():
+    paper = equibot_preset("paper")
+    assert paper.widths == (256, 512, 1024) and paper.scheduler.kind == "ddpm"
+    assert paper.scheduler.num_inference_steps == 100 and paper.encoder_hidden == 128
+    cpu = equibot_preset("cpu")
+    assert cpu.scheduler.kind == "ddim" and cpu.scheduler.num_inference_steps == 8
+    assert EquiBotConfig.paper() == paper and EquiBotConfig.cpu(horizon=32).horizon == 32
+    with pytest.raises(ValueError, match="preset"):
+        equibot_preset("gpu")
+    with pytest.raises(ValueError, match="encoder_points"):
+        EquiBotConfig(encoder_points=4)
+    with pytest.raises(ValueError, match="horizon"):
+        EquiBotConfig(horizon=10, widths=(8, 16, 32))
+    with pytest.raises(ValueError, match="obs_keys"):
+        EquiBotConfig(obs_keys=("agent_pos",))
+    with pytest.raises(ValueError, match="kernel_size"):
+        EquiBotConfig(kernel_size=4)

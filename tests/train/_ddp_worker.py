@@ -1,0 +1,35 @@
+"""Run by test_ddp.py under ``python -m torch.distributed.run --nproc_per_node 2``."""
+
+import os
+import sys
+from pathlib import Path
+
+import torch
+from _train_fakes import FakeConfig, FakeDataset, FakePolicy
+from safetensors.torch import save_file
+
+from equimanip.train import TrainConfig, train
+
+torch.set_num_threads(1)
+out = Path(sys.argv[1])
+torch.manual_seed(0)
+policy = FakePolicy(FakeConfig())
+if os.environ["RANK"] == "1":  # DDP must broadcast rank 0's initial weights
+    torch.nn.init.zeros_(policy.net[0].weight)
+cfg = TrainConfig(
+    steps=4,
+    batch_size=8,
+    lr=1e-2,
+    warmup=1,
+    ckpt_every=2,
+    log_every=1,
+    device="cpu",
+    progress=False,
+    seed=1,
+)
+res = train(policy, FakeDataset(n=24), cfg, out / "run", export=False)
+save_file(
+    {k: v.contiguous() for k, v in policy.state_dict().items()},
+    str(out / f"rank{os.environ['RANK']}.safetensors"),
+)
+print("done", os.environ["RANK"], res.steps, flush=True)
