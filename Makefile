@@ -3,11 +3,19 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+EQ := $(BIN)/equimanip
 
 export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE := 1
 
-.PHONY: install test demo lint bench repro
+# Long measurements (not tests). Their outputs land in runs/ (git-ignored).
+RUNS := runs
+MINUTES_BASELINE ?= 20
+MINUTES_EQUIBOT ?= 30
+EPISODES ?= 100
+HARD_TASK ?= stack_blocks
+
+.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -22,12 +30,39 @@ install: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -p no:cacheprovider -n 2 tests
 
+# the equivariance table of every layer, then collect -> train dp3 -> evaluate (about 15 min)
 demo: $(STAMP)
-	$(BIN)/equimanip check
+	$(EQ) check
+	$(EQ) demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests
 	$(BIN)/ruff format --check src tests
 
 bench: $(STAMP)
-	$(BIN)/equimanip bench ops
+	$(EQ) bench ops --threads 1
+	$(EQ) bench env
+
+repro: repro-envs repro-baselines repro-equibot
+
+# symmetry of every task (10 random g per setting) and expert success over 100 seeds
+repro-envs: $(STAMP)
+	$(BIN)/python -m equimanip.envs.verify
+
+$(RUNS)/%_10.zarr: $(STAMP)
+	$(EQ) collect --task $* --setting canonical --episodes 10 --out $@
+
+# dp3 on 10 canonical demos, evaluated in canonical / se3 / sim3
+repro-baselines: $(RUNS)/pick_place_10.zarr
+	$(EQ) train --policy dp3 --preset cpu --data $< --out $(RUNS)/dp3_pick_place \
+	  --minutes $(MINUTES_BASELINE) --no-progress
+	$(EQ) eval --run $(RUNS)/dp3_pick_place --settings canonical,se3,sim3 \
+	  --episodes $(EPISODES) --workers 2 --no-progress
+
+repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
+	for task in pick_place $(HARD_TASK); do \
+	  $(EQ) train --policy equibot --preset cpu --batch-size 32 --data $(RUNS)/$${task}_10.zarr \
+	    --out $(RUNS)/equibot_$$task --minutes $(MINUTES_EQUIBOT) --no-progress && \
+	  $(EQ) eval --run $(RUNS)/equibot_$$task --settings canonical,se3,sim3 \
+	    --episodes $(EPISODES) --workers 2 --no-progress || exit 1; \
+	done

@@ -6,6 +6,7 @@ Commands are imported lazily so that `equimanip check` does not pay for MuJoCo o
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 # command -> module exposing a dataclass `Args` and `main(args) -> int`
@@ -13,14 +14,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("equimanip.testing.check", "equivariance table of every registered layer"),
     "collect": ("equimanip.data.collect", "run a scripted expert, write demos to a zarr store"),
     "render": ("equimanip.envs.render", "GIF of an expert (or policy) rollout"),
-    "train": ("equimanip.train.cli", "train a registered policy on a zarr store"),
+    "train": ("equimanip.commands.train", "train a registered policy on a zarr store"),
     "eval": ("equimanip.eval.cli", "evaluate a run under canonical / se3 / sim3"),
-    "demo": ("equimanip.demo", "the main job: collect, train dp3, evaluate, print the table"),
+    "demo": (
+        "equimanip.commands.demo",
+        "the main job: collect, train dp3, evaluate, print the table",
+    ),
     "serve": ("equimanip.serve.server", "serve a trained policy to a robot client"),
 }
 BENCHES: dict[str, tuple[str, str]] = {
     "ops": ("equimanip.bench.ops", "time equivariant ops (SO(2) conv vs tensor product, ...)"),
     "env": ("equimanip.bench.env", "control steps per second of the benchmark tasks"),
+    "policies": ("equimanip.bench.policies", "inference latency per chunk, policies side by side"),
 }
 
 
@@ -38,8 +43,10 @@ def _run(module_name: str, prog: str, argv: list[str]) -> int:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as err:
         if err.name and module_name.startswith(err.name):
-            print(f"equimanip: '{prog}' is not available in this build ({module_name})",
-                  file=sys.stderr)
+            print(
+                f"equimanip: '{prog}' is not available in this build ({module_name})",
+                file=sys.stderr,
+            )
             return 2
         raise
     args = tyro.cli(module.Args, args=argv, prog=f"equimanip {prog}")
@@ -48,6 +55,8 @@ def _run(module_name: str, prog: str, argv: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    # headless rendering (wrist camera, GIFs) needs EGL; must be set before mujoco is imported
+    os.environ.setdefault("MUJOCO_GL", "egl")
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0

@@ -2,9 +2,9 @@
 
 import json
 
+from equimanip.commands import train as train_cli
 from equimanip.data import make_synthetic_store
 from equimanip.eval import cli as eval_cli
-from equimanip.train import cli as train_cli
 
 
 def test_train_then_eval_run_dir(tmp_path, capsys):

@@ -8,14 +8,6 @@ from equimanip.nn._attention import GraphAttentionBlock
 from equimanip.testing import SH, Point, assert_equivariant
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():  # tiny tensors: threads only add contention on the shared 2-core machine
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _inputs(seed=0, b=2, n=12, q=7, c_src=8, c_dst=6, lmax=3, same=False):
     g = torch.Generator().manual_seed(seed)
     m = (lmax + 1) ** 2

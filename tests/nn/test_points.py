@@ -7,14 +7,6 @@ from equimanip.geometry import SE3
 from equimanip.nn._points import farthest_point_sampling, gather_points, knn
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():  # tiny tensors: threads only add contention on the shared 2-core machine
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _brute_fps(xyz: torch.Tensor, m: int, first: int) -> list[int]:
     out = [first]
     for _ in range(m - 1):

@@ -9,14 +9,6 @@ from equimanip.reps import order_of_row, spherical_harmonics
 from equimanip.testing import SH, Invariant, Vector, assert_equivariant
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():  # tiny tensors: threads only add contention on the shared 2-core machine
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _edges(seed=0, e=24, lmax=3, c=4, edge_dim=5, zero_edge=True):
     gen = torch.Generator().manual_seed(seed)
     x = torch.randn(e, (lmax + 1) ** 2, c, generator=gen, dtype=torch.float64)

@@ -15,15 +15,6 @@ from equimanip.testing import Custom, Invariant, VectorFeature, assert_equivaria
 D64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # 2 shared cores: oneDNN convolutions spin-wait with 2 threads under load
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _feat(*shape, seed=0):
     return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=D64)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
 import torch
 
 from equimanip.data import make_synthetic_store
@@ -24,13 +23,3 @@ def batch_for(policy, store, b: int = 4):
     ds = policy.make_dataset(store)
     step = max(1, len(ds) // b)
     return ds.get_batch(list(range(0, len(ds), step))[:b])
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models: extra threads only contend on the shared 2-core CPU (measured: 100 tiny
-    training steps took 167 s with the default threads under load, 3.4 s with one)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)

@@ -29,15 +29,6 @@ B, T, N, H = 2, 2, 24, 8
 SIM3 = dict(group="sim3", scale_range=(0.25, 4.0), translation_range=2.0, n_elements=8)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # 2 shared cores: oneDNN spin-waits with 2 threads under load (measured 28x slower convs)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _tiny(**kw) -> EquiBotConfig:
     return EquiBotConfig.tiny(horizon=H, **kw)
 
@@ -229,9 +220,14 @@ def test_noise_in_world_axes_breaks_the_same_seed_check(monkeypatch):
         return pol.predict_action({"obs/point_cloud": pc, "obs/agent_pos": agent}, gen)
 
     with pytest.raises(AssertionError, match="not equivariant"):
-        assert_equivariant(act, (data["obs/point_cloud"], data["obs/agent_pos"]),
-                           (PointCloud(), AgentPos()), Action(), dtypes=(torch.float32,),
-                           **{**SIM3, "n_elements": 2})
+        assert_equivariant(
+            act,
+            (data["obs/point_cloud"], data["obs/agent_pos"]),
+            (PointCloud(), AgentPos()),
+            Action(),
+            dtypes=(torch.float32,),
+            **{**SIM3, "n_elements": 2},
+        )
 
 
 def test_predict_action_shape_and_seed():

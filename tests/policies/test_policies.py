@@ -11,7 +11,7 @@ import copy
 import numpy as np
 import pytest
 import torch
-from _policy_helpers import batch_for, one_thread, tiny_policy, tiny_store  # noqa: F401
+from _policy_helpers import batch_for, tiny_policy, tiny_store
 
 from equimanip.data import ReplayStore
 from equimanip.policies import (

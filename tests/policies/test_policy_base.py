@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 import torch
-from _policy_helpers import batch_for, one_thread, tiny_store  # noqa: F401
+from _policy_helpers import batch_for, tiny_store
 
 from equimanip.policies import (
     Policy,

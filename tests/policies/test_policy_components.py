@@ -6,7 +6,6 @@ import math
 
 import pytest
 import torch
-from _policy_helpers import one_thread  # noqa: F401
 
 from equimanip.policies.components import (
     ConditionalUnet1D,

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import Sim3
-from . import make
+from . import TASKS, make
 from .base import SETTINGS, sample_transform
 
 __all__ = [
@@ -141,3 +141,31 @@ def expert_success_rate(
 
 def _failed_seeds(task: str, setting: str, seeds: Iterable[int]) -> list[int]:
     return [s for s in seeds if not expert_rollout(task, setting, s).success]
+
+
+def main(n_elements: int = 10, n_seeds: int = 100) -> int:
+    """`make repro-envs`: symmetry (n_elements g per setting) and expert success per task.
+
+    Prints a markdown table; exits non-zero when a task misses a floor (symmetry, or 95%
+    expert success in any setting).
+    """
+    print("| task | se3 max dev (m) | sim3 max dev (m) | expert success canonical / se3 / sim3 |")
+    print("|---|---|---|---|")
+    ok = True
+    for task in TASKS:
+        se3 = symmetry_report(task, n_elements, "se3")
+        sim3 = symmetry_report(task, n_elements, "sim3")
+        rates = [expert_success_rate(task, s, range(n_seeds)) for s in SETTINGS]
+        ok &= se3["passed"] and sim3["passed"] and min(rates) >= 0.95
+        dev = [max(r["max_objects"], r["max_gripper"]) for r in (se3, sim3)]
+        print(
+            f"| {task} | {dev[0]:.1e} | {dev[1]:.1e} | "
+            + " / ".join(f"{100 * r:.0f}%" for r in rates)
+            + " |",
+            flush=True,
+        )
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -15,7 +15,17 @@ from ._rotations import (
 )
 
 __all__ = [
-    "SE3", "SO3", "Sim3", "axis_angle_to_matrix", "check_rotation_matrix", "geodesic_angle",
-    "matrix_to_axis_angle", "matrix_to_quaternion", "matrix_to_rotation_6d",
-    "quaternion_to_matrix", "random_rotation_matrix", "rotation_6d_to_matrix", "skew",
+    "SE3",
+    "SO3",
+    "Sim3",
+    "axis_angle_to_matrix",
+    "check_rotation_matrix",
+    "geodesic_angle",
+    "matrix_to_axis_angle",
+    "matrix_to_quaternion",
+    "matrix_to_rotation_6d",
+    "quaternion_to_matrix",
+    "random_rotation_matrix",
+    "rotation_6d_to_matrix",
+    "skew",
 ]

@@ -60,14 +60,18 @@ class Sim3:
         dtype = ref.dtype if ref is not None else torch.float64
         device = ref.device if ref is not None else None
         if rotation is None:
-            b = translation.shape[:-1] if translation is not None else (
-                scale.shape if isinstance(scale, Tensor) else ()
+            b = (
+                translation.shape[:-1]
+                if translation is not None
+                else (scale.shape if isinstance(scale, Tensor) else ())
             )
             rotation = torch.eye(3, dtype=dtype, device=device).expand(*b, 3, 3).clone()
         rotation = torch.as_tensor(rotation, dtype=dtype, device=device)
         b = rotation.shape[:-2]
         if check:
-            check_rotation_matrix(rotation, "rotation", atol=1e-4 if dtype == torch.float32 else 1e-8)
+            check_rotation_matrix(
+                rotation, "rotation", atol=1e-4 if dtype == torch.float32 else 1e-8
+            )
         if translation is None:
             translation = torch.zeros(*b, 3, dtype=dtype, device=device)
         if scale is None:
@@ -80,8 +84,11 @@ class Sim3:
     @classmethod
     def identity(cls, *batch: int, dtype=torch.float64, device=None) -> Sim3:
         eye = torch.eye(3, dtype=dtype, device=device).expand(*batch, 3, 3).clone()
-        return cls(eye, torch.zeros(*batch, 3, dtype=dtype, device=device),
-                   torch.ones(batch, dtype=dtype, device=device))
+        return cls(
+            eye,
+            torch.zeros(*batch, 3, dtype=dtype, device=device),
+            torch.ones(batch, dtype=dtype, device=device),
+        )
 
     @classmethod
     def random(
@@ -241,10 +248,21 @@ class SE3(Sim3):
             raise ValueError(f"SE3 scale must be 1, got {self.scale.flatten()[:4].tolist()}")
 
     @classmethod
-    def random(cls, *batch: int, translation_range: float = 1.0, generator=None,
-               dtype=torch.float64, device=None) -> SE3:  # type: ignore[override]
-        g = Sim3.random(*batch, translation_range=translation_range, generator=generator,
-                        dtype=dtype, device=device)
+    def random(
+        cls,
+        *batch: int,
+        translation_range: float = 1.0,
+        generator=None,
+        dtype=torch.float64,
+        device=None,
+    ) -> SE3:  # type: ignore[override]
+        g = Sim3.random(
+            *batch,
+            translation_range=translation_range,
+            generator=generator,
+            dtype=dtype,
+            device=device,
+        )
         return cls(g.rotation, g.translation, torch.ones_like(g.scale))
 
 
@@ -259,14 +277,20 @@ class SO3(SE3):
     @classmethod
     def random(cls, *batch: int, generator=None, dtype=torch.float64, device=None) -> SO3:  # type: ignore[override]
         r = random_rotation_matrix(*batch, generator=generator, dtype=dtype, device=device)
-        return cls(r, torch.zeros(*batch, 3, dtype=dtype, device=device),
-                   torch.ones(batch, dtype=dtype, device=device))
+        return cls(
+            r,
+            torch.zeros(*batch, 3, dtype=dtype, device=device),
+            torch.ones(batch, dtype=dtype, device=device),
+        )
 
     @classmethod
     def from_rotation_6d(cls, d6: Tensor) -> SO3:
         r = rotation_6d_to_matrix(d6)
-        return cls(r, torch.zeros(*r.shape[:-2], 3, dtype=r.dtype, device=r.device),
-                   torch.ones(r.shape[:-2], dtype=r.dtype, device=r.device))
+        return cls(
+            r,
+            torch.zeros(*r.shape[:-2], 3, dtype=r.dtype, device=r.device),
+            torch.ones(r.shape[:-2], dtype=r.dtype, device=r.device),
+        )
 
 
 def _result_type(a: Sim3, b: Sim3) -> type[Sim3]:

@@ -109,11 +109,15 @@ def skew(v: Tensor) -> Tensor:
 
 
 def geodesic_angle(r1: Tensor, r2: Tensor) -> Tensor:
-    """(..., 3, 3), (..., 3, 3) -> (...) angle of r1^T r2 in [0, pi] radians (atan2 form, stable)."""
+    """(..., 3, 3), (..., 3, 3) -> (...) angle of r1^T r2 in [0, pi] (atan2 form: stable)."""
     rel = r1.transpose(-1, -2) @ r2
     tr = rel[..., 0, 0] + rel[..., 1, 1] + rel[..., 2, 2]
     axis = torch.stack(
-        [rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0], rel[..., 1, 0] - rel[..., 0, 1]],
+        [
+            rel[..., 2, 1] - rel[..., 1, 2],
+            rel[..., 0, 2] - rel[..., 2, 0],
+            rel[..., 1, 0] - rel[..., 0, 1],
+        ],
         -1,
     )
     return torch.atan2(axis.norm(dim=-1), tr - 1)
@@ -122,7 +126,7 @@ def geodesic_angle(r1: Tensor, r2: Tensor) -> Tensor:
 def random_rotation_matrix(
     *shape: int, generator: torch.Generator | None = None, dtype=torch.float64, device=None
 ) -> Tensor:
-    """Uniform (Haar) random rotations of shape (*shape, 3, 3) from normalised Gaussian quaternions."""
+    """Uniform (Haar) rotations (*shape, 3, 3) from normalised Gaussian quaternions."""
     q = torch.randn(*shape, 4, generator=generator, dtype=dtype, device=device)
     return quaternion_to_matrix(q)
 
@@ -138,4 +142,6 @@ def check_rotation_matrix(r: Tensor, name: str = "rotation", atol: float = 1e-5)
         raise ValueError(f"{name} is not orthonormal: max |R^T R - I| = {err:.3g} > {atol}")
     det = torch.linalg.det(r)
     if r.numel() and (det < 0).any():
-        raise ValueError(f"{name} has determinant {det.min().item():.3g}: a reflection, not a rotation")
+        raise ValueError(
+            f"{name} has determinant {det.min().item():.3g}: a reflection, not a rotation"
+        )

@@ -1,5 +1,26 @@
-"""equimanip.nn."""
-from ._vector_neurons import (  # noqa: E402  (engineer C: vector neurons)
+"""Equivariant layers. Features are plain tensors; each module carries `rep_in` / `rep_out`.
+
+SH features are `(..., (lmax+1)**2, c)` (degree-major, e3nn's real basis: docs/conventions.md);
+vector-neuron features are `(..., c, 3)`; points are `(b, n, 3)`.
+"""
+
+from ._activation import (
+    NormGate,
+    S2Activation,
+    SeparableS2Activation,
+    default_s2_resolution,
+    s2_activation_equivariance_error,
+)
+from ._attention import GaussianRBF, GraphAttentionBlock
+from ._film import EFiLM, iFiLM
+from ._linear import EquivariantLinear, check_sh_features
+from ._norm import EquivariantLayerNorm, EquivariantRMSNorm
+from ._points import farthest_point_sampling, gather_points, knn
+from ._pool import SHMaxPool, SHUpsample
+from ._so2_conv import EdgeFrame, SO2Convolution, edge_frame, edge_rotation
+from ._spherical_conv import SphericalConv
+from ._temporal_sh import SHTemporalConv1d
+from ._vector_neurons import (
     VecConv1d,
     VNInvariant,
     VNLayout,
@@ -10,24 +31,39 @@ from ._vector_neurons import (  # noqa: E402  (engineer C: vector neurons)
     VNMish,
     vn_dot,
 )
-from ._activation import (  # noqa: E402  (engineer A: SH nonlinearities)
-    NormGate,
-    S2Activation,
-    SeparableS2Activation,
-    default_s2_resolution,
-    s2_activation_equivariance_error,
-)
-from ._film import EFiLM, iFiLM  # noqa: E402  (engineer A)
-from ._linear import EquivariantLinear, check_sh_features  # noqa: E402  (engineer A)
-from ._norm import EquivariantLayerNorm, EquivariantRMSNorm  # noqa: E402  (engineer A)
-from ._spherical_conv import SphericalConv  # noqa: E402  (engineer A)
-from ._temporal_sh import SHTemporalConv1d  # noqa: E402  (engineer A)
-from ._points import farthest_point_sampling, gather_points, knn  # noqa: E402  (engineer B)
-from ._pool import SHMaxPool, SHUpsample  # noqa: E402  (engineer B)
-from ._so2_conv import (  # noqa: E402  (engineer B: eSCN convolution)
-    EdgeFrame,
-    SO2Convolution,
-    edge_frame,
-    edge_rotation,
-)
-from ._attention import GaussianRBF, GraphAttentionBlock  # noqa: E402  (engineer B)
+
+__all__ = [
+    "EdgeFrame",
+    "EFiLM",
+    "EquivariantLayerNorm",
+    "EquivariantLinear",
+    "EquivariantRMSNorm",
+    "GaussianRBF",
+    "GraphAttentionBlock",
+    "NormGate",
+    "S2Activation",
+    "SeparableS2Activation",
+    "SHMaxPool",
+    "SHTemporalConv1d",
+    "SHUpsample",
+    "SO2Convolution",
+    "SphericalConv",
+    "VecConv1d",
+    "VNInvariant",
+    "VNLayout",
+    "VNLeakyReLU",
+    "VNLinear",
+    "VNMaxPool",
+    "VNMeanPool",
+    "VNMish",
+    "check_sh_features",
+    "default_s2_resolution",
+    "edge_frame",
+    "edge_rotation",
+    "farthest_point_sampling",
+    "gather_points",
+    "iFiLM",
+    "knn",
+    "s2_activation_equivariance_error",
+    "vn_dot",
+]

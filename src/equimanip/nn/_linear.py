@@ -25,7 +25,9 @@ def check_sh_features(x: Tensor, lmax: int, channels: int | None, name: str = "x
         if rows is not None and rows != m and math.isqrt(rows) ** 2 == rows:
             hint = f" (it has {rows} SH rows: lmax={math.isqrt(rows) - 1}, expected lmax={lmax})"
         c = "c" if channels is None else channels
-        raise ValueError(f"{name} must have shape (..., {m}, {c}), got {tuple(x.shape)}{hint}")
+        raise ValueError(
+            f"{name} must have shape (..., {m}, {c}) for lmax={lmax}, got {tuple(x.shape)}{hint}"
+        )
     if not x.is_floating_point():
         raise ValueError(f"{name} must be floating point, got dtype {x.dtype}")
     if not torch.compiler.is_compiling():

@@ -11,22 +11,19 @@ import torch
 from torch import Tensor, nn
 
 from ..reps import SHLayout, degree_of_row
-from ._points import _check_xyz, check_finite, gather_points, knn
+from ._linear import check_sh_features
+from ._points import _check_xyz, gather_points, knn
 
 __all__ = ["SHMaxPool", "SHUpsample", "check_sh_feature"]
 
 
 def check_sh_feature(name: str, x: Tensor, lmax: int, lead: tuple[int, ...] | None = None) -> None:
-    """ValueError unless `x` is a finite `(*lead, (lmax+1)**2, c)` float tensor."""
-    m = (lmax + 1) ** 2
-    if not isinstance(x, Tensor) or x.dim() < 2 or x.shape[-2] != m:
-        shape = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
-        raise ValueError(f"{name} must have shape (..., {m}, c) for lmax={lmax}, got {shape}")
+    """`check_sh_features` plus a check of the leading shape `(*lead, (lmax+1)**2, c)`."""
+    check_sh_features(x, lmax, None, name=name)
     if lead is not None and tuple(x.shape[:-2]) != tuple(lead):
         raise ValueError(
             f"{name} must have leading shape {tuple(lead)}, got {tuple(x.shape)} (lmax={lmax})"
         )
-    check_finite(name, x)
 
 
 def _check_k(k: int, name: str = "k") -> None:

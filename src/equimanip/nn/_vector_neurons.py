@@ -31,8 +31,15 @@ from torch import Tensor, nn
 from ..reps._layout import ScalarLayout
 
 __all__ = [
-    "VNLayout", "VNLinear", "VNLeakyReLU", "VNMish", "VNMaxPool", "VNMeanPool", "VNInvariant",
-    "VecConv1d", "vn_dot",
+    "VNLayout",
+    "VNLinear",
+    "VNLeakyReLU",
+    "VNMish",
+    "VNMaxPool",
+    "VNMeanPool",
+    "VNInvariant",
+    "VecConv1d",
+    "vn_dot",
 ]
 
 # Norms below this are treated as zero (clamped): far below any feature seen in practice, so the
@@ -142,8 +149,14 @@ class VNLeakyReLU(_Directional):
     homogeneous of degree 1 (so SIM(3)-equivariant on vector features).
     """
 
-    def __init__(self, channels: int, negative_slope: float = 0.2, *,
-                 share_direction: bool = False, channel_dim: int = -2) -> None:
+    def __init__(
+        self,
+        channels: int,
+        negative_slope: float = 0.2,
+        *,
+        share_direction: bool = False,
+        channel_dim: int = -2,
+    ) -> None:
         super().__init__(channels, share_direction, channel_dim)
         if not 0.0 <= negative_slope < 1.0:
             raise ValueError(f"negative_slope must be in [0, 1), got {negative_slope=!r}")
@@ -169,8 +182,9 @@ class VNMish(_Directional):
     scale-normalised features, as EquiBot's U-Net does.
     """
 
-    def __init__(self, channels: int, *, share_direction: bool = False,
-                 channel_dim: int = -2) -> None:
+    def __init__(
+        self, channels: int, *, share_direction: bool = False, channel_dim: int = -2
+    ) -> None:
         super().__init__(channels, share_direction, channel_dim)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -283,8 +297,9 @@ class VecConv1d(nn.Module):
     ("same" length for odd kernels at stride 1).
     """
 
-    def __init__(self, c_in: int, c_out: int, kernel: int, *, stride: int = 1,
-                 padding: int | None = None) -> None:
+    def __init__(
+        self, c_in: int, c_out: int, kernel: int, *, stride: int = 1, padding: int | None = None
+    ) -> None:
         super().__init__()
         _check_channels(c_in, "c_in")
         _check_channels(c_out, "c_out")
@@ -305,10 +320,16 @@ class VecConv1d(nn.Module):
             raise ValueError(f"x must be (b, {self.c_in}, 3, T), got shape {tuple(x.shape)}")
         # x, y and z rows go through the same 1-D convolution, as a batch of 3 b sequences
         b, c, _, t = x.shape
-        y = F.conv1d(x.transpose(1, 2).reshape(b * 3, c, t), self.weight, stride=self.stride,
-                     padding=self.padding)  # (3 b, c_out, T')
+        y = F.conv1d(
+            x.transpose(1, 2).reshape(b * 3, c, t),
+            self.weight,
+            stride=self.stride,
+            padding=self.padding,
+        )  # (3 b, c_out, T')
         return y.reshape(b, 3, self.c_out, y.shape[-1]).transpose(1, 2)
 
     def extra_repr(self) -> str:
-        return (f"{self.rep_in} -> {self.rep_out}, kernel={self.kernel}, stride={self.stride}, "
-                f"padding={self.padding}, layout (b, c, 3, T), no bias")
+        return (
+            f"{self.rep_in} -> {self.rep_out}, kernel={self.kernel}, stride={self.stride}, "
+            f"padding={self.padding}, layout (b, c, 3, T), no bias"
+        )

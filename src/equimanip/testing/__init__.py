@@ -24,8 +24,23 @@ from ._types import (
 )
 
 __all__ = [
-    "SH", "TOLERANCES", "Action", "AgentPos", "Custom", "Direction", "EquivarianceReport",
-    "Invariant", "Point", "PointCloud", "Pose", "Rotation", "TensorType", "Vector",
-    "VectorFeature", "assert_equivariant", "equivariance_error", "random_group_elements",
+    "SH",
+    "TOLERANCES",
+    "Action",
+    "AgentPos",
+    "Custom",
+    "Direction",
+    "EquivarianceReport",
+    "Invariant",
+    "Point",
+    "PointCloud",
+    "Pose",
+    "Rotation",
+    "TensorType",
+    "Vector",
+    "VectorFeature",
+    "assert_equivariant",
+    "equivariance_error",
+    "random_group_elements",
     "tolerance",
 ]

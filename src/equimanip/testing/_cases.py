@@ -111,8 +111,12 @@ def _register_sh_layers():
     @layer_case("nn.GraphAttentionBlock", "se3", "grid")
     def _attention(gen):
         layer = enn.GraphAttentionBlock(LMAX, 2, C, k=16, r_max=2.0).double()
-        inputs = (_randn(gen, 1, 256, 3), _randn(gen, 1, 256, M, C), _randn(gen, 1, 64, 3),
-                  _randn(gen, 1, 64, M, C))
+        inputs = (
+            _randn(gen, 1, 256, 3),
+            _randn(gen, 1, 256, M, C),
+            _randn(gen, 1, 64, 3),
+            _randn(gen, 1, 64, M, C),
+        )
         return layer, inputs, (Point(), SH(LMAX), Point(), SH(LMAX)), (SH(LMAX),)
 
 
@@ -121,8 +125,12 @@ def _register_vn_layers():
     from .. import nn as enn
 
     def temporal(p):  # (b, c, 3, t) channels
-        return Custom(lambda g, x: (g.scale.to(x.dtype) ** p)
-                      * torch.einsum("ij,bcjt->bcit", g.rotation.to(x.dtype), x))
+        return Custom(
+            lambda g, x: (
+                (g.scale.to(x.dtype) ** p)
+                * torch.einsum("ij,bcjt->bcit", g.rotation.to(x.dtype), x)
+            )
+        )
 
     cases = [
         ("nn.VNLinear", "sim3", lambda: enn.VNLinear(16, 32), (64, 16, 3), 1, VectorFeature(1)),
@@ -132,6 +140,7 @@ def _register_vn_layers():
         ("nn.VNInvariant", "se3", lambda: enn.VNInvariant(16), (64, 16, 3), 0, Invariant()),
     ]
     for name, group, make, shape, p, out in cases:
+
         def build(gen, make=make, shape=shape, p=p, out=out):
             return make().double(), (_randn(gen, *shape),), (VectorFeature(p),), (out,)
 

@@ -13,7 +13,12 @@ from ..geometry import SE3, SO3, Sim3
 from ._tolerances import tolerance
 from ._types import TensorType
 
-__all__ = ["EquivarianceReport", "assert_equivariant", "equivariance_error", "random_group_elements"]
+__all__ = [
+    "EquivarianceReport",
+    "assert_equivariant",
+    "equivariance_error",
+    "random_group_elements",
+]
 
 GROUPS = ("so3", "se3", "sim3")
 

@@ -15,8 +15,19 @@ from torch import Tensor
 from ..geometry import Sim3
 
 __all__ = [
-    "TensorType", "Invariant", "Point", "Vector", "Direction", "VectorFeature", "SH", "Rotation",
-    "Pose", "PointCloud", "Action", "AgentPos", "Custom",
+    "TensorType",
+    "Invariant",
+    "Point",
+    "Vector",
+    "Direction",
+    "VectorFeature",
+    "SH",
+    "Rotation",
+    "Pose",
+    "PointCloud",
+    "Action",
+    "AgentPos",
+    "Custom",
 ]
 
 
@@ -87,7 +98,8 @@ class SH(TensorType):
         m = (self.lmax + 1) ** 2
         if x.shape[self.axis] != m:
             raise ValueError(
-                f"SH(lmax={self.lmax}) expects size {m} on axis {self.axis}, got shape {tuple(x.shape)}"
+                f"SH(lmax={self.lmax}) expects size {m} on axis {self.axis}, "
+                f"got shape {tuple(x.shape)}"
             )
         d = wigner_D(self.lmax, g.rotation.to(x.dtype))  # (m, m)
         y = torch.movedim(x, self.axis, -1) @ d.transpose(-1, -2)

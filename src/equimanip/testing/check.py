@@ -51,18 +51,28 @@ def run_cases(elements: int = 20, seed: int = 0, only: str | None = None) -> lis
         gen = torch.Generator().manual_seed(seed)
         t0 = time.perf_counter()
         fn, inputs, in_types, out_types = case.build(gen)
-        rep = equivariance_error(fn, inputs, in_types, out_types, group=case.group,
-                                 n_elements=elements, tol=case.tol, seed=seed)
-        rows.append({
-            "layer": case.name,
-            "group": case.group,
-            "err64": rep.worst(torch.float64),
-            "err32": rep.worst(torch.float32),
-            "tol64": tolerance(case.tol, torch.float64),
-            "tol32": tolerance(case.tol, torch.float32),
-            "ok": rep.ok,
-            "seconds": round(time.perf_counter() - t0, 3),
-        })
+        rep = equivariance_error(
+            fn,
+            inputs,
+            in_types,
+            out_types,
+            group=case.group,
+            n_elements=elements,
+            tol=case.tol,
+            seed=seed,
+        )
+        rows.append(
+            {
+                "layer": case.name,
+                "group": case.group,
+                "err64": rep.worst(torch.float64),
+                "err32": rep.worst(torch.float32),
+                "tol64": tolerance(case.tol, torch.float64),
+                "tol32": tolerance(case.tol, torch.float32),
+                "ok": rep.ok,
+                "seconds": round(time.perf_counter() - t0, 3),
+            }
+        )
     return rows
 
 
@@ -89,16 +99,24 @@ def main(args: Args) -> int:
         print(f"no layer matches only={args.only!r}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps([{k: r[k] for k in ("layer", "group", "err64", "err32", "ok")}
-                          for r in rows], indent=1))
+        print(
+            json.dumps(
+                [{k: r[k] for k in ("layer", "group", "err64", "err32", "ok")} for r in rows],
+                indent=1,
+            )
+        )
     else:
         w = max(len(r["layer"]) for r in rows)
         print(f"{'layer':<{w}}  group  {'float64 err':>11}  {'float32 err':>11}  result")
         for r in rows:
             status = "pass" if r["ok"] else f"FAIL (tol {r['tol64']:.0e}/{r['tol32']:.0e})"
-            print(f"{r['layer']:<{w}}  {r['group']:<5}  {r['err64']:>11.2e}  {r['err32']:>11.2e}  "
-                  f"{status}")
+            print(
+                f"{r['layer']:<{w}}  {r['group']:<5}  {r['err64']:>11.2e}  {r['err32']:>11.2e}  "
+                f"{status}"
+            )
         n_ok = sum(r["ok"] for r in rows)
-        print(f"\n{n_ok}/{len(rows)} layers within tolerance "
-              f"({args.elements} random group elements each)")
+        print(
+            f"\n{n_ok}/{len(rows)} layers within tolerance "
+            f"({args.elements} random group elements each)"
+        )
     return 0 if all(r["ok"] for r in rows) else 1

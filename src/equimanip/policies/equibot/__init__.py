@@ -7,6 +7,14 @@ from .model import EquiBotPolicy
 from .unet import VecConditionalUnet1d
 
 __all__ = [
-    "ACTION_COMPONENTS", "AGENT_POS_COMPONENTS", "PRESETS", "Component", "EncoderOutput",
-    "EquiBotConfig", "EquiBotPolicy", "SIM3Encoder", "VecConditionalUnet1d", "equibot_preset",
+    "ACTION_COMPONENTS",
+    "AGENT_POS_COMPONENTS",
+    "PRESETS",
+    "Component",
+    "EncoderOutput",
+    "EquiBotConfig",
+    "EquiBotPolicy",
+    "SIM3Encoder",
+    "VecConditionalUnet1d",
+    "equibot_preset",
 ]

@@ -33,8 +33,13 @@ import torch
 from torch import Tensor
 
 __all__ = [
-    "ACTION_COMPONENTS", "AGENT_POS_COMPONENTS", "KINDS", "Component", "canonicalize",
-    "decanonicalize", "normalizer_layout",
+    "ACTION_COMPONENTS",
+    "AGENT_POS_COMPONENTS",
+    "KINDS",
+    "Component",
+    "canonicalize",
+    "decanonicalize",
+    "normalizer_layout",
 ]
 
 KINDS = ("position", "velocity", "direction", "scalar")
@@ -50,8 +55,9 @@ class Component:
         if self.kind not in KINDS:
             raise ValueError(f"Component {self.name!r}: kind={self.kind!r} not in {KINDS}")
         if self.kind != "scalar" and len(self.index) != 3:
-            raise ValueError(f"Component {self.name!r}: a {self.kind} needs 3 indices, "
-                             f"got index={self.index}")
+            raise ValueError(
+                f"Component {self.name!r}: a {self.kind} needs 3 indices, got index={self.index}"
+            )
 
     @property
     def is_vector(self) -> bool:
@@ -85,8 +91,9 @@ def normalizer_layout(table: tuple[Component, ...]) -> list[tuple[str, int]]:
     return seg + [("scalar", 1) for _ in sca]
 
 
-def canonicalize(x: Tensor, table: tuple[Component, ...], centroid: Tensor,
-                 scale: Tensor) -> tuple[Tensor, Tensor]:
+def canonicalize(
+    x: Tensor, table: tuple[Component, ...], centroid: Tensor, scale: Tensor
+) -> tuple[Tensor, Tensor]:
     """Raw world-frame ``x`` (b, ..., D) -> canonical vectors (b, ..., n_vec, 3) and scalars
     (b, ..., n_scalar), with ``centroid`` (b, 3) and ``scale`` (b,)."""
     vec, sca = _split(table)
@@ -105,8 +112,14 @@ def canonicalize(x: Tensor, table: tuple[Component, ...], centroid: Tensor,
     return torch.stack(out, dim=-2), scalars
 
 
-def decanonicalize(vectors: Tensor, scalars: Tensor, table: tuple[Component, ...], dim: int,
-                   centroid: Tensor, scale: Tensor) -> Tensor:
+def decanonicalize(
+    vectors: Tensor,
+    scalars: Tensor,
+    table: tuple[Component, ...],
+    dim: int,
+    centroid: Tensor,
+    scale: Tensor,
+) -> Tensor:
     """Inverse of :func:`canonicalize`: (b, ..., n_vec, 3), (b, ..., n_scalar) -> (b, ..., dim)
     world frame (indices the table does not name are left zero)."""
     vec, sca = _split(table)

@@ -47,8 +47,9 @@ class EquiBotConfig(PolicyConfig):
     kernel_size: int = 5
     step_embed_dim: int = 64
     scheduler: SchedulerConfig = field(
-        default_factory=lambda: SchedulerConfig(kind="ddim", num_train_timesteps=100,
-                                                num_inference_steps=8)
+        default_factory=lambda: SchedulerConfig(
+            kind="ddim", num_train_timesteps=100, num_inference_steps=8
+        )
     )
     position_margin: float = 1.5
 
@@ -56,26 +57,36 @@ class EquiBotConfig(PolicyConfig):
         super().__post_init__()
         self.widths = tuple(self.widths)
         self.scalar_widths = tuple(self.scalar_widths)
-        for f in ("encoder_hidden", "encoder_latent", "encoder_layers", "knn_k", "kernel_size",
-                  "step_embed_dim"):
+        for f in (
+            "encoder_hidden",
+            "encoder_latent",
+            "encoder_layers",
+            "knn_k",
+            "kernel_size",
+            "step_embed_dim",
+        ):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"EquiBotConfig.{f}={v!r} must be a positive int")
         if self.encoder_points and self.encoder_points < self.knn_k + 1:
-            raise ValueError(f"{self.encoder_points=} must be 0 (all) or >= knn_k + 1 = "
-                             f"{self.knn_k + 1}")
+            raise ValueError(
+                f"{self.encoder_points=} must be 0 (all) or >= knn_k + 1 = {self.knn_k + 1}"
+            )
         if "point_cloud" not in self.obs_keys or "agent_pos" not in self.obs_keys:
             raise ValueError(f"{self.obs_keys=} must contain 'point_cloud' and 'agent_pos'")
         if self.action_dim != 10:
             raise ValueError(f"{self.action_dim=} must be 10 (position + 6-D rotation + finger)")
         if not self.widths or min(self.widths) < 1:
             raise ValueError(f"{self.widths=} must be a non-empty tuple of positive ints")
-        if self.scalar_widths and (len(self.scalar_widths) != len(self.widths)
-                                   or min(self.scalar_widths) < 1):
+        if self.scalar_widths and (
+            len(self.scalar_widths) != len(self.widths) or min(self.scalar_widths) < 1
+        ):
             raise ValueError(f"{self.scalar_widths=} must be empty or match {self.widths=}")
         if self.horizon % 2 ** (len(self.widths) - 1):
-            raise ValueError(f"{self.horizon=} must be divisible by 2**(len(widths)-1)="
-                             f"{2 ** (len(self.widths) - 1)}")
+            raise ValueError(
+                f"{self.horizon=} must be divisible by 2**(len(widths)-1)="
+                f"{2 ** (len(self.widths) - 1)}"
+            )
         if self.kernel_size % 2 != 1:
             raise ValueError(f"{self.kernel_size=} must be odd")
         if self.step_embed_dim % 2 or self.step_embed_dim < 4:
@@ -88,8 +99,16 @@ class EquiBotConfig(PolicyConfig):
     @classmethod
     def tiny(cls, **kwargs) -> EquiBotConfig:
         """Test sizes: horizon 8, encoder 8 x 1 layer, U-Net (8, 16), DDIM 8."""
-        base = dict(horizon=8, n_action_steps=4, encoder_hidden=8, encoder_latent=4,
-                    encoder_layers=1, widths=(8, 16), scalar_widths=(8, 8), step_embed_dim=8)
+        base = dict(
+            horizon=8,
+            n_action_steps=4,
+            encoder_hidden=8,
+            encoder_latent=4,
+            encoder_layers=1,
+            widths=(8, 16),
+            scalar_widths=(8, 8),
+            step_embed_dim=8,
+        )
         return cls(**{**base, **kwargs})
 
     @classmethod
@@ -109,14 +128,25 @@ class EquiBotConfig(PolicyConfig):
 
 PRESETS: dict[str, dict] = {
     # small enough to train on 2 CPU cores: latest cloud only, at most 256 points
-    "cpu": dict(encoder_hidden=32, encoder_latent=16, encoder_layers=2, widths=(32, 64, 128),
-                encode_all_frames=False, encoder_points=256,
-                step_embed_dim=64,
-                scheduler=dict(kind="ddim", num_train_timesteps=100, num_inference_steps=8)),
+    "cpu": dict(
+        encoder_hidden=32,
+        encoder_latent=16,
+        encoder_layers=2,
+        widths=(32, 64, 128),
+        encode_all_frames=False,
+        encoder_points=256,
+        step_embed_dim=64,
+        scheduler=dict(kind="ddim", num_train_timesteps=100, num_inference_steps=8),
+    ),
     # the paper: encoder 4 layers x 128, U-Net 256/512/1024, DDPM 100
-    "paper": dict(encoder_hidden=128, encoder_latent=64, encoder_layers=4,
-                  widths=(256, 512, 1024), step_embed_dim=128,
-                  scheduler=dict(kind="ddpm", num_train_timesteps=100, num_inference_steps=100)),
+    "paper": dict(
+        encoder_hidden=128,
+        encoder_latent=64,
+        encoder_layers=4,
+        widths=(256, 512, 1024),
+        step_embed_dim=128,
+        scheduler=dict(kind="ddpm", num_train_timesteps=100, num_inference_steps=100),
+    ),
 }
 
 

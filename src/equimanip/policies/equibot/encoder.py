@@ -86,8 +86,15 @@ class SIM3Encoder(nn.Module):
         k: neighbours per point for the edge features (paper 8).
     """
 
-    def __init__(self, *, hidden: int = 64, latent: int = 32, layers: int = 4, k: int = 8,
-                 negative_slope: float = 0.2) -> None:
+    def __init__(
+        self,
+        *,
+        hidden: int = 64,
+        latent: int = 32,
+        layers: int = 4,
+        k: int = 8,
+        negative_slope: float = 0.2,
+    ) -> None:
         super().__init__()
         for name, v in (("hidden", hidden), ("latent", latent), ("layers", layers), ("k", k)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -120,9 +127,11 @@ class SIM3Encoder(nn.Module):
         """``points`` (b, n, 3) world frame -> :class:`EncoderOutput`."""
         centroid, spread = check_point_cloud(points, self.k)
         if not self.fitted:
-            raise ValueError("normalizer statistic for key 'point_cloud' (SIM3Encoder.ref_size) "
-                             "is missing: call policy.fit_normalizer(dataset) (or the encoder's "
-                             "fit_reference(points)) first")
+            raise ValueError(
+                "normalizer statistic for key 'point_cloud' (SIM3Encoder.ref_size) "
+                "is missing: call policy.fit_normalizer(dataset) (or the encoder's "
+                "fit_reference(points)) first"
+            )
         p = (points - centroid[:, None]) / spread[:, None, None]  # (b, n, 3) unit spread
         idx, _ = knn(p, p, self.k + 1)  # (b, n, k+1): the point itself first
         nbr = gather_points(p, idx[..., 1:])  # (b, n, k, 3)
@@ -142,5 +151,7 @@ class SIM3Encoder(nn.Module):
         )
 
     def extra_repr(self) -> str:
-        return (f"hidden={self.hidden}, latent={self.latent}, layers={self.layers}, k={self.k}, "
-                f"ref_size={float(self.ref_size):.4g}")
+        return (
+            f"hidden={self.hidden}, latent={self.latent}, layers={self.layers}, k={self.k}, "
+            f"ref_size={float(self.ref_size):.4g}"
+        )

@@ -84,26 +84,35 @@ class EquiBotPolicy(Policy):
     def __init__(self, config: EquiBotConfig) -> None:
         super().__init__(config)
         c = config
-        self.encoder = SIM3Encoder(hidden=c.encoder_hidden, latent=c.encoder_latent,
-                                   layers=c.encoder_layers, k=c.knn_k)
+        self.encoder = SIM3Encoder(
+            hidden=c.encoder_hidden, latent=c.encoder_latent, layers=c.encoder_layers, k=c.knn_k
+        )
         frames = c.n_obs_steps if c.encode_all_frames else 1
         n_cond_vec = frames * c.encoder_latent + c.n_obs_steps * _N_AGENT_VEC
         self.cond_readout = VNInvariant(n_cond_vec, frame=3)
         e = c.step_embed_dim
         self.step_embedding = SinusoidalEmbedding(e)
         self.step_mlp = nn.Sequential(nn.Linear(e, 4 * e), nn.Mish(), nn.Linear(4 * e, e))
-        cond_dim = (e + frames * self.encoder.invariant_dim + c.n_obs_steps * _N_AGENT_SCA
-                    + 3 * n_cond_vec)
+        cond_dim = (
+            e + frames * self.encoder.invariant_dim + c.n_obs_steps * _N_AGENT_SCA + 3 * n_cond_vec
+        )
         self.unet = VecConditionalUnet1d(
-            vec_in=_N_ACT_VEC, scalar_in=_N_ACT_SCA, cond_dim=cond_dim, cond_vec=n_cond_vec,
-            widths=c.widths, scalar_widths=c.unet_scalar_widths, kernel=c.kernel_size,
+            vec_in=_N_ACT_VEC,
+            scalar_in=_N_ACT_SCA,
+            cond_dim=cond_dim,
+            cond_vec=n_cond_vec,
+            widths=c.widths,
+            scalar_widths=c.unet_scalar_widths,
+            kernel=c.kernel_size,
         )
         self.sampler = DiffusionSampler(c.scheduler)
 
     # ---------------------------------------------------------------- normalisation
     def normalizer_layouts(self) -> dict[str, list[tuple[str, int]]]:
-        return {AGENT_KEY: normalizer_layout(AGENT_POS_COMPONENTS),
-                ACTION_KEY: normalizer_layout(ACTION_COMPONENTS)}
+        return {
+            AGENT_KEY: normalizer_layout(AGENT_POS_COMPONENTS),
+            ACTION_KEY: normalizer_layout(ACTION_COMPONENTS),
+        }
 
     @torch.no_grad()
     def fit_normalizer(self, data: Any) -> None:
@@ -127,17 +136,21 @@ class EquiBotPolicy(Policy):
         agent = arrays["agent_pos"].reshape(-1, 13)
         action = arrays["action"].reshape(-1, 10)
         if not pc.shape[0] == agent.shape[0] == action.shape[0]:
-            raise ValueError(f"fit_normalizer: point_cloud, agent_pos and action need the same "
-                             f"number of frames; got {pc.shape[0]}, {agent.shape[0]}, "
-                             f"{action.shape[0]}")
+            raise ValueError(
+                f"fit_normalizer: point_cloud, agent_pos and action need the same "
+                f"number of frames; got {pc.shape[0]}, {agent.shape[0]}, "
+                f"{action.shape[0]}"
+            )
         if pc.shape[0] > _FIT_MAX_FRAMES:  # evenly spaced subset bounds the cost
             sel = torch.linspace(0, pc.shape[0] - 1, _FIT_MAX_FRAMES).round().long()
             pc, agent, action = pc[sel], agent[sel], action[sel]
         self.encoder.fit_reference(pc)
         centroid, spread = check_point_cloud(pc, self.config.knn_k)
         scale = spread / self.encoder.ref_size
-        flat = {AGENT_KEY: _flat(*canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)),
-                ACTION_KEY: _flat(*canonicalize(action, ACTION_COMPONENTS, centroid, scale))}
+        flat = {
+            AGENT_KEY: _flat(*canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)),
+            ACTION_KEY: _flat(*canonicalize(action, ACTION_COMPONENTS, centroid, scale)),
+        }
         self.normalizer.fit(flat)
         stats = self.normalizer.get_stats()
         for key, st in stats.items():
@@ -157,13 +170,16 @@ class EquiBotPolicy(Policy):
             if x is None:
                 raise ValueError(f"policy 'equibot' needs observation key {k!r}; got {sorted(obs)}")
             if x.ndim < 3 or x.shape[1] != c.n_obs_steps:
-                raise ValueError(f"observation {k!r} must be (b, n_obs_steps={c.n_obs_steps}, "
-                                 f"...); got shape {tuple(x.shape)}")
+                raise ValueError(
+                    f"observation {k!r} must be (b, n_obs_steps={c.n_obs_steps}, "
+                    f"...); got shape {tuple(x.shape)}"
+                )
             out.append(x)
         pc, agent = out
         if pc.ndim != 4 or pc.shape[-1] < 3:
-            raise ValueError(f"observation 'point_cloud' must be (b, t, n, 3[+k]); got "
-                             f"{tuple(pc.shape)}")
+            raise ValueError(
+                f"observation 'point_cloud' must be (b, t, n, 3[+k]); got {tuple(pc.shape)}"
+            )
         if agent.ndim != 3 or agent.shape[-1] != 13:
             raise ValueError(
                 f"observation 'agent_pos' must be (b, t, 13); got {tuple(agent.shape)}"
@@ -188,11 +204,17 @@ class EquiBotPolicy(Policy):
         vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)
         vec, sca = _unflat(self.normalizer.normalize(AGENT_KEY, _flat(vec, sca)), _N_AGENT_VEC)
         cond_vec = torch.cat([enc.equivariant.reshape(b, -1, 3), vec.reshape(b, -1, 3)], dim=1)
-        cond = torch.cat([enc.invariant.reshape(b, -1), sca.reshape(b, -1),
-                          self.cond_readout(cond_vec)], dim=-1)
+        cond = torch.cat(
+            [enc.invariant.reshape(b, -1), sca.reshape(b, -1), self.cond_readout(cond_vec)], dim=-1
+        )
         frame = _gram_schmidt(vec[:, -1, 1], vec[:, -1, 2])  # latest gripper axes x, y
-        return {"centroid": centroid, "scale": scale, "frame": frame, "cond": cond,
-                "cond_vec": cond_vec}
+        return {
+            "centroid": centroid,
+            "scale": scale,
+            "frame": frame,
+            "cond": cond,
+            "cond_vec": cond_vec,
+        }
 
     def _subsample(self, pc: Tensor) -> Tensor:
         """(..., n, 3) -> (..., m, 3) at evenly spaced indices when n > encoder_points."""
@@ -207,8 +229,9 @@ class EquiBotPolicy(Policy):
         timesteps (b,) -> (b, h, 10). SO(3)-equivariant in (x's vectors, cond_vec)."""
         vec, sca = _unflat(x, _N_ACT_VEC)  # (b, h, 3, 3), (b, h, 1)
         emb = self.step_mlp(self.step_embedding(timesteps).to(cond.dtype))
-        v, s = self.unet(vec.permute(0, 2, 3, 1), sca.transpose(1, 2),
-                         torch.cat([emb, cond], dim=-1), cond_vec)
+        v, s = self.unet(
+            vec.permute(0, 2, 3, 1), sca.transpose(1, 2), torch.cat([emb, cond], dim=-1), cond_vec
+        )
         return _flat(v.permute(0, 3, 1, 2), s.transpose(1, 2))
 
     def predict_noise(self, obs: Mapping[str, Tensor], x: Tensor, timesteps: Tensor) -> Tensor:
@@ -227,8 +250,9 @@ class EquiBotPolicy(Policy):
         return loss, {"loss": float(loss.detach())}
 
     @torch.no_grad()
-    def predict_action(self, obs: Mapping[str, Tensor],
-                       generator: torch.Generator | None = None) -> Tensor:
+    def predict_action(
+        self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None
+    ) -> Tensor:
         cnd = self.condition(obs)
         q = cnd["frame"]  # (b, 3, 3)
         cond, cond_vec = cnd["cond"], cnd["cond_vec"]
@@ -243,12 +267,14 @@ class EquiBotPolicy(Policy):
             return rotate(eps, q.transpose(1, 2))
 
         shape = (b, self.config.horizon, self.config.action_dim)
-        x_local = self.sampler.sample(denoise_local, shape, generator=generator,
-                                      device=cond.device, dtype=cond.dtype)
+        x_local = self.sampler.sample(
+            denoise_local, shape, generator=generator, device=cond.device, dtype=cond.dtype
+        )
         x0 = self.normalizer.unnormalize(ACTION_KEY, rotate(x_local, q))
         vec, sca = _unflat(x0, _N_ACT_VEC)
-        return decanonicalize(vec, sca, ACTION_COMPONENTS, self.config.action_dim,
-                              cnd["centroid"], cnd["scale"])
+        return decanonicalize(
+            vec, sca, ACTION_COMPONENTS, self.config.action_dim, cnd["centroid"], cnd["scale"]
+        )
 
     # ---------------------------------------------------------------- helpers
     def prepare_action_raw(self, batch: Mapping[str, Tensor]) -> Tensor:
@@ -256,8 +282,10 @@ class EquiBotPolicy(Policy):
             raise ValueError(f"batch needs key 'action'; got {sorted(batch)}")
         a, c = batch["action"], self.config
         if a.ndim != 3 or a.shape[1:] != (c.horizon, c.action_dim):
-            raise ValueError(f"batch['action'] must be (b, horizon={c.horizon}, "
-                             f"{c.action_dim}); got {tuple(a.shape)}")
+            raise ValueError(
+                f"batch['action'] must be (b, horizon={c.horizon}, "
+                f"{c.action_dim}); got {tuple(a.shape)}"
+            )
         _check_finite(a, "action")
         return a.to(self.encoder.edge.weight.dtype)
 

@@ -94,8 +94,9 @@ class _FiLM(nn.Module):
 
 
 class _ResBlock(nn.Module):
-    def __init__(self, c_in: int, cs_in: int, c: int, cs: int, cond_dim: int, cond_vec: int,
-                 kernel: int) -> None:
+    def __init__(
+        self, c_in: int, cs_in: int, c: int, cs: int, cond_dim: int, cond_vec: int, kernel: int
+    ) -> None:
         super().__init__()
         self.block1 = _ConvBlock(c_in, cs_in, c, cs, kernel)
         self.block2 = _ConvBlock(c, cs, c, cs, kernel)
@@ -144,17 +145,27 @@ class VecConditionalUnet1d(nn.Module):
         scalar_widths: scalar channels per level (default: widths // 4, at least 8).
     """
 
-    def __init__(self, *, vec_in: int, scalar_in: int, cond_dim: int, cond_vec: int,
-                 widths: tuple[int, ...] = (64, 128, 256),
-                 scalar_widths: tuple[int, ...] | None = None, kernel: int = 5) -> None:
+    def __init__(
+        self,
+        *,
+        vec_in: int,
+        scalar_in: int,
+        cond_dim: int,
+        cond_vec: int,
+        widths: tuple[int, ...] = (64, 128, 256),
+        scalar_widths: tuple[int, ...] | None = None,
+        kernel: int = 5,
+    ) -> None:
         super().__init__()
         widths = tuple(widths)
         if scalar_widths is None:
             scalar_widths = tuple(max(8, w // 4) for w in widths)
         scalar_widths = tuple(scalar_widths)
         if not widths or len(scalar_widths) != len(widths) or min(widths + scalar_widths) < 1:
-            raise ValueError(f"widths={widths} and scalar_widths={scalar_widths} must be "
-                             "non-empty positive tuples of the same length")
+            raise ValueError(
+                f"widths={widths} and scalar_widths={scalar_widths} must be "
+                "non-empty positive tuples of the same length"
+            )
         if kernel % 2 != 1:
             raise ValueError(f"kernel must be odd, got {kernel=}")
         self.vec_in, self.scalar_in, self.levels = vec_in, scalar_in, len(widths)
@@ -164,34 +175,45 @@ class VecConditionalUnet1d(nn.Module):
         c_prev, cs_prev = vec_in, scalar_in
         for i, (c, cs) in enumerate(zip(widths, scalar_widths)):
             last = i == len(widths) - 1
-            self.down.append(nn.ModuleList([
-                _ResBlock(c_prev, cs_prev, c, cs, **args),
-                _ResBlock(c, cs, c, cs, **args),
-                nn.Identity() if last else _Down(c, cs),
-            ]))
+            self.down.append(
+                nn.ModuleList(
+                    [
+                        _ResBlock(c_prev, cs_prev, c, cs, **args),
+                        _ResBlock(c, cs, c, cs, **args),
+                        nn.Identity() if last else _Down(c, cs),
+                    ]
+                )
+            )
             c_prev, cs_prev = c, cs
-        self.mid = nn.ModuleList([_ResBlock(c_prev, cs_prev, c_prev, cs_prev, **args)
-                                  for _ in range(2)])
+        self.mid = nn.ModuleList(
+            [_ResBlock(c_prev, cs_prev, c_prev, cs_prev, **args) for _ in range(2)]
+        )
         self.up = nn.ModuleList()
         rev = list(zip(widths, scalar_widths))[::-1]
         for i in range(len(rev) - 1):
             (c, cs), (c_out, cs_out) = rev[i], rev[i + 1]
-            self.up.append(nn.ModuleList([
-                _ResBlock(2 * c, 2 * cs, c_out, cs_out, **args),
-                _ResBlock(c_out, cs_out, c_out, cs_out, **args),
-                _Up(c_out, cs_out),
-            ]))
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        _ResBlock(2 * c, 2 * cs, c_out, cs_out, **args),
+                        _ResBlock(c_out, cs_out, c_out, cs_out, **args),
+                        _Up(c_out, cs_out),
+                    ]
+                )
+            )
         c0, cs0 = widths[0], scalar_widths[0]
         self.final_block = _ConvBlock(c0, cs0, c0, cs0, kernel)
         self.final_v = VecConv1d(c0, vec_in, 1)
         self.final_s = nn.Conv1d(cs0, scalar_in, 1)
 
-    def forward(self, v: Tensor, s: Tensor, cond: Tensor,
-                cond_vec: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, v: Tensor, s: Tensor, cond: Tensor, cond_vec: Tensor
+    ) -> tuple[Tensor, Tensor]:
         h = v.shape[-1]
         if h % 2 ** (self.levels - 1):
-            raise ValueError(f"horizon h={h} must be divisible by 2**(levels-1)="
-                             f"{2 ** (self.levels - 1)}")
+            raise ValueError(
+                f"horizon h={h} must be divisible by 2**(levels-1)={2 ** (self.levels - 1)}"
+            )
         skips = []
         for res1, res2, down in self.down:
             v, s = res1(v, s, cond, cond_vec)

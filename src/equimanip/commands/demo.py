@@ -60,10 +60,10 @@ def _say(msg: str) -> None:
 
 def main(args: Args) -> int:
     """Run the pipeline; returns 0 on success (1 when collection kept too few episodes)."""
+    from equimanip.commands import train as train_cli
     from equimanip.data import collect
     from equimanip.eval import cli as eval_cli
     from equimanip.eval._report import markdown_table
-    from equimanip.train import cli as train_cli
     from equimanip.train import find_latest_checkpoint
 
     t0 = time.perf_counter()

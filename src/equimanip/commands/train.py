@@ -28,9 +28,7 @@ from equimanip.policies import (
     make_policy,
     policy_class,
 )
-
-from ._config import TrainConfig
-from ._loop import train
+from equimanip.train import TrainConfig, train
 
 __all__ = ["Args", "build_dataset", "build_policy_config", "main"]
 

@@ -3,10 +3,10 @@ import json
 import pytest
 import torch
 
+from equimanip.commands.train import Args, build_policy_config, main
 from equimanip.data import make_synthetic_store
 from equimanip.policies import load_policy
 from equimanip.train import load_checkpoint, read_log
-from equimanip.train.cli import Args, build_policy_config, main
 
 
 @pytest.fixture(scope="module")
@@ -81,10 +81,10 @@ def test_train_cli_missing_key_names_it(tmp_path):
 
 def test_resume_exact_with_dp3(tmp_path, store_path):
     """The acceptance test on a real policy: DDIM noise and timesteps come from torch's RNG."""
+    from equimanip.commands.train import build_dataset
     from equimanip.data import ReplayStore
     from equimanip.policies import make_policy
     from equimanip.train import TrainConfig, train
-    from equimanip.train.cli import build_dataset
 
     cfg = build_policy_config("dp3", "tiny", ("horizon=8", "n_action_steps=4"))
     ds = build_dataset(ReplayStore.open(store_path), cfg)

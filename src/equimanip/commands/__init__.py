@@ -1,0 +1,1 @@
+"""Command modules that wire several layers together (above every library layer)."""
