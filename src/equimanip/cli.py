@@ -13,14 +13,13 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("equimanip.testing.check", "equivariance table of every registered layer"),
     "collect": ("equimanip.data.collect", "run a scripted expert, write demos to a zarr store"),
-    "render": ("equimanip.envs.render", "GIF of an expert (or policy) rollout"),
+    "render": ("equimanip.envs.render", "GIF of an expert rollout"),
     "train": ("equimanip.commands.train", "train a registered policy on a zarr store"),
     "eval": ("equimanip.eval.cli", "evaluate a run under canonical / se3 / sim3"),
     "demo": (
         "equimanip.commands.demo",
         "the main job: collect, train dp3, evaluate, print the table",
     ),
-    "serve": ("equimanip.serve.server", "serve a trained policy to a robot client"),
 }
 BENCHES: dict[str, tuple[str, str]] = {
     "ops": ("equimanip.bench.ops", "time equivariant ops (SO(2) conv vs tensor product, ...)"),

@@ -205,22 +205,23 @@ def main(args: Args) -> int:
         eval_episodes=args.eval_episodes,
         eval_workers=args.eval_workers,
     )
+    main_rank = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "data.json").write_text(
-        json.dumps(
-            {
-                "data": str(args.data),
-                "episodes": store.n_episodes,
-                "samples": len(dataset),
-                "task": attrs.get("task"),
-                "setting": attrs.get("setting"),
-                "n_points": n_points,
-            },
-            indent=1,
+    if main_rank:
+        (args.out / "data.json").write_text(
+            json.dumps(
+                {
+                    "data": str(args.data),
+                    "episodes": store.n_episodes,
+                    "samples": len(dataset),
+                    "task": attrs.get("task"),
+                    "setting": attrs.get("setting"),
+                    "n_points": n_points,
+                },
+                indent=1,
+            )
         )
-    )
     n_params = sum(p.numel() for p in policy.parameters())
-    main_rank = os.environ.get("RANK", "0") == "0"
     if main_rank:
         print(
             f"train: {config.name} ({n_params:,} parameters) on {len(dataset)} samples from "

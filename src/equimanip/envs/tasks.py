@@ -382,7 +382,7 @@ class PressButton(Task):
         y = self.YS[env.variation["colors"].index(c)]
         _, Rp = env.body_pose("panel")
         n = Rp[:, 0]
-        face = _local(env, "panel", (0.03 + 0.02 - env.joint_pos(f"button_{c}") * 0, y, 0.09))
+        face = _local(env, "panel", (0.03 + 0.02, y, 0.09))
         R = _horizontal(n, fingers_vertical=False)
         pre = face + 0.1 * n
         return [
