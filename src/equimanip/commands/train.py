@@ -217,6 +217,7 @@ def main(args: Args) -> int:
                     "task": attrs.get("task"),
                     "setting": attrs.get("setting"),
                     "n_points": n_points,
+                    "table_points": attrs.get("table_points", True),
                 },
                 indent=1,
             )

@@ -50,6 +50,7 @@ class Args:
     noise: float = 0.0  # expert waypoint noise (canonical metres)
     max_attempts_factor: float = 2.0  # give up after ceil(episodes * factor) attempts
     n_points: int = 1024  # point-cloud size
+    table_points: bool = True  # False: crop the cloud above the table (objects + gripper only)
     wrist_rgb: bool = True  # also store the 84x84 wrist image (needs GL: MUJOCO_GL=egl)
     progress: bool = True  # show a progress bar
 
@@ -157,7 +158,12 @@ def main(args: Args) -> int:
     }
     obs_mode = "full" if args.wrist_rgb else "pc"
     env = make(
-        args.task, setting=args.setting, seed=args.seed, obs_mode=obs_mode, n_points=args.n_points
+        args.task,
+        setting=args.setting,
+        seed=args.seed,
+        obs_mode=obs_mode,
+        n_points=args.n_points,
+        table_points=args.table_points,
     )
     max_attempts = int(math.ceil(args.episodes * args.max_attempts_factor))
     episodes, infos, seeds = [], [], []
@@ -212,6 +218,7 @@ def main(args: Args) -> int:
         "keyframe_names": list(old_attrs.get("keyframe_names", []))
         + [i["keyframe_names"] for i in infos],
         "n_points": args.n_points,
+        "table_points": args.table_points,
         "noise": args.noise,
         "control_hz": 10,
         "step_convention": "step t holds the observation before action t",

@@ -38,6 +38,10 @@ GRIPPER_START_ROT = TOP_DOWN
 # points make the scene's pose (the "up" direction) observable under SE(3) / SIM(3).
 WORKSPACE_LO = np.array([-0.45, -0.45, -0.01])
 WORKSPACE_HI = np.array([0.45, 0.45, 0.6])
+# With table_points=False the crop starts just above the table top (z = 0): the cloud holds the
+# objects, fixtures and gripper only, like the segmented clouds of EquiBot and DP3. The scene's
+# pose stays observable through the gripper's pose, which moves with the scene.
+ABOVE_TABLE_Z = 0.002
 CAMERA_NAMES = ("front", "left", "right")
 
 COLORS = {

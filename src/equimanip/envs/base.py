@@ -28,6 +28,7 @@ import torch
 from ..geometry import Sim3
 from ._mjcf import SUBSTEPS, Transform, to_xml
 from ._scene import (
+    ABOVE_TABLE_Z,
     CAMERA_NAMES,
     FINGER_MAX,
     GRIPPER_START_POS,
@@ -120,6 +121,7 @@ class EquiManipEnv(gym.Env):
         obs_mode: str = "pc",
         n_points: int = 1024,
         max_steps: int | None = None,
+        table_points: bool = True,
     ):
         if setting not in SETTINGS:
             raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
@@ -131,6 +133,7 @@ class EquiManipEnv(gym.Env):
         self.setting = setting
         self.obs_mode = obs_mode
         self.n_points = n_points
+        self.table_points = bool(table_points)
         self._fixed = check_transform(transform) if transform is not None else None
         self._next_seed = int(seed)
         self.max_steps = int(max_steps or task.max_steps)
@@ -186,7 +189,10 @@ class EquiManipEnv(gym.Env):
     @property
     def workspace_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) crop box in *canonical* scene coordinates (map points by g⁻¹ first)."""
-        return WORKSPACE_LO.copy(), WORKSPACE_HI.copy()
+        lo = WORKSPACE_LO.copy()
+        if not self.table_points:
+            lo[2] = ABOVE_TABLE_Z
+        return lo, WORKSPACE_HI.copy()
 
     @property
     def scene_scale(self) -> float:

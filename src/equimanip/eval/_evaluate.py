@@ -216,6 +216,7 @@ def evaluate(
     if make_env is None:
         env_kwargs["obs_mode"] = _obs_mode(policy)
         env_kwargs["n_points"] = int(n_points or info.get("n_points") or 1024)
+        env_kwargs["table_points"] = bool(info.get("table_points", True))  # as in training
     out = Path(out_dir) if out_dir is not None else None
     jobs = []
     for s in settings:

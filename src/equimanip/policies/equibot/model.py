@@ -28,7 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ...nn._vector_neurons import VNInvariant
+from ...geometry import rotation_6d_to_matrix
+from ...nn import VNInvariant
 from ..base import Policy, register_policy
 from ..components import DiffusionSampler, SinusoidalEmbedding
 from .canon import (
@@ -51,14 +52,6 @@ _N_AGENT_SCA = len(AGENT_POS_COMPONENTS) - _N_AGENT_VEC  # 1
 _N_ACT_VEC = sum(c.is_vector for c in ACTION_COMPONENTS)  # 3
 _N_ACT_SCA = len(ACTION_COMPONENTS) - _N_ACT_VEC  # 1
 _FIT_MAX_FRAMES = 4096
-
-
-def _gram_schmidt(a: Tensor, b: Tensor) -> Tensor:
-    """Columns (a, b) (..., 3) -> rotation (..., 3, 3) with first column a/|a| (equivariant)."""
-    x = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    y = b - (x * b).sum(-1, keepdim=True) * x
-    y = y / y.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return torch.stack([x, y, torch.cross(x, y, dim=-1)], dim=-1)
 
 
 def _check_finite(x: Tensor, key: str) -> None:
@@ -207,7 +200,8 @@ class EquiBotPolicy(Policy):
         cond = torch.cat(
             [enc.invariant.reshape(b, -1), sca.reshape(b, -1), self.cond_readout(cond_vec)], dim=-1
         )
-        frame = _gram_schmidt(vec[:, -1, 1], vec[:, -1, 2])  # latest gripper axes x, y
+        # latest gripper axes x, y -> a rotation (Gram-Schmidt; rotates with the scene)
+        frame = rotation_6d_to_matrix(torch.cat([vec[:, -1, 1], vec[:, -1, 2]], dim=-1))
         return {
             "centroid": centroid,
             "scale": scale,
