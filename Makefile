@@ -49,19 +49,21 @@ repro: repro-envs repro-baselines repro-equibot
 repro-envs: $(STAMP)
 	$(BIN)/python -m equimanip.envs.verify
 
+# clouds cropped above the table (objects, fixtures, gripper), as in the EquiBot / DP3 papers
 $(RUNS)/%_10.zarr: $(STAMP)
-	$(EQ) collect --task $* --setting canonical --episodes 10 --out $@
+	$(EQ) collect --task $* --setting canonical --episodes 10 --no-table-points --out $@
 
 # dp3 on 10 canonical demos, evaluated in canonical / se3 / sim3
 repro-baselines: $(RUNS)/pick_place_10.zarr
-	$(EQ) train --policy dp3 --preset cpu --data $< --out $(RUNS)/dp3_pick_place \
+	$(EQ) train --policy dp3 --preset cpu --warmup 100 --data $< --out $(RUNS)/dp3_pick_place \
 	  --minutes $(MINUTES_BASELINE) --no-progress
 	$(EQ) eval --run $(RUNS)/dp3_pick_place --settings canonical,se3,sim3 \
 	  --episodes $(EPISODES) --workers 2 --no-progress
 
 repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 	for task in pick_place $(HARD_TASK); do \
-	  $(EQ) train --policy equibot --preset cpu --batch-size 32 --data $(RUNS)/$${task}_10.zarr \
+	  $(EQ) train --policy equibot --preset cpu --batch-size 32 --warmup 100 \
+	    --data $(RUNS)/$${task}_10.zarr \
 	    --out $(RUNS)/equibot_$$task --minutes $(MINUTES_EQUIBOT) --no-progress && \
 	  $(EQ) eval --run $(RUNS)/equibot_$$task --settings canonical,se3,sim3 \
 	    --episodes $(EPISODES) --workers 2 --no-progress || exit 1; \

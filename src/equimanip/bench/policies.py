@@ -19,13 +19,14 @@ import torch
 from ..data import make_synthetic_store
 from ..policies import config_class, make_policy
 
-# (label, policy name, preset, config overrides). "paper" = the paper's network sizes.
+# (label, policy name, preset, scheduler overrides); the label states the sampler, so set it.
+# "paper" = the paper's network sizes.
 ROWS: list[tuple[str, str, str, dict]] = [
     ("dp3 cpu (DDIM 10)", "dp3", "cpu", {}),
     ("dp3 paper (DDIM 10)", "dp3", "paper", {}),
-    ("equibot cpu (DDIM 8)", "equibot", "cpu", {}),
+    ("equibot cpu (DDIM 8)", "equibot", "cpu", {"kind": "ddim", "num_inference_steps": 8}),
     ("equibot cpu (DDPM 100)", "equibot", "cpu", {"kind": "ddpm", "num_inference_steps": 100}),
-    ("equibot paper (DDIM 8)", "equibot", "paper", {}),
+    ("equibot paper (DDIM 8)", "equibot", "paper", {"kind": "ddim", "num_inference_steps": 8}),
     ("equibot paper (DDPM 100)", "equibot", "paper", {"kind": "ddpm", "num_inference_steps": 100}),
 ]
 

@@ -85,6 +85,7 @@ def main(args: Args) -> int:
                 episodes=args.demos,
                 out=demos,
                 n_points=args.n_points,
+                table_points=False,  # objects + gripper: what dp3 learns from fastest here
                 wrist_rgb=False,
                 progress=args.progress,
             )
