@@ -81,13 +81,12 @@ def test_train_cli_missing_key_names_it(tmp_path):
 
 def test_resume_exact_with_dp3(tmp_path, store_path):
     """The acceptance test on a real policy: DDIM noise and timesteps come from torch's RNG."""
-    from equimanip.commands.train import build_dataset
     from equimanip.data import ReplayStore
     from equimanip.policies import make_policy
     from equimanip.train import TrainConfig, train
 
     cfg = build_policy_config("dp3", "tiny", ("horizon=8", "n_action_steps=4"))
-    ds = build_dataset(ReplayStore.open(store_path), cfg)
+    ds = make_policy(cfg).make_dataset(ReplayStore.open(store_path))
     tc = TrainConfig(
         steps=4,
         batch_size=8,

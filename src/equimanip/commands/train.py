@@ -19,18 +19,17 @@ from typing import Any
 
 import torch
 
-from equimanip.data import KeyframeDataset, ReplayStore, SequenceDataset
+from equimanip.data import ReplayStore
 from equimanip.policies import (
     PolicyConfig,
     config_class,
     config_from_dict,
     config_to_dict,
     make_policy,
-    policy_class,
 )
 from equimanip.train import TrainConfig, train
 
-__all__ = ["Args", "build_dataset", "build_policy_config", "main"]
+__all__ = ["Args", "build_policy_config", "main"]
 
 PRESETS = ("default", "cpu", "tiny")
 
@@ -117,23 +116,6 @@ def build_policy_config(
     return config_from_dict(cls, doc)
 
 
-def build_dataset(store: ReplayStore, config: PolicyConfig) -> torch.utils.data.Dataset:
-    """The dataset a policy trains on, built from its config's window and keys."""
-    kind = policy_class(config.name).dataset_kind
-    if kind == "sequence":
-        return SequenceDataset(
-            store,
-            n_obs_steps=config.n_obs_steps,
-            horizon=config.horizon,
-            n_action_steps=config.n_action_steps,
-            obs_keys=config.obs_keys,
-            needed_by=config.name,
-        )
-    if kind == "keyframe":
-        return KeyframeDataset(store, obs_keys=config.obs_keys, needed_by=config.name)
-    raise ValueError(f"policy {config.name!r} has unknown dataset_kind={kind!r}")
-
-
 def _make_eval_fn(args: Args, task: str, n_points: int | None):
     # The trainer is below the evaluator in the layer order: it only receives this callable.
     from equimanip.eval import evaluate
@@ -168,9 +150,9 @@ def main(args: Args) -> int:
     else:
         config = build_policy_config(args.policy, args.preset, args.set)
     store = ReplayStore.open(args.data)
-    dataset = build_dataset(store, config)
     torch.manual_seed(args.seed)
     policy = make_policy(config)
+    dataset = policy.make_dataset(store)  # the window and keys come from the policy's config
     policy.fit_normalizer(dataset)  # on resume, the checkpoint's statistics replace these
 
     attrs = dict(getattr(store, "attrs", {}) or {})
