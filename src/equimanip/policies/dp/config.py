@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from ..base import PolicyConfig
@@ -46,19 +47,21 @@ class DPConfig(PolicyConfig):
 
     @classmethod
     def tiny(cls, **kwargs) -> DPConfig:
-        """Test sizes: U-Net (16, 32), step embedding 16, small encoders, 4 sampling steps."""
-        sched = _dp_scheduler()
-        sched.num_inference_steps = 4
+        """Test sizes: U-Net (16, 32), step embedding 16, small encoders, 4 sampling steps
+        (the family's own encoder and scheduler choices otherwise kept)."""
+        defaults = {f.name: f for f in dataclasses.fields(cls)}
+        sched = dataclasses.replace(defaults["scheduler"].default_factory(), num_inference_steps=4)
+        enc = defaults["encoder"].default_factory()
         kwargs.setdefault("scheduler", sched)
         kwargs.setdefault("unet", UNetConfig(down_dims=(16, 32), step_embed_dim=16))
         kwargs.setdefault(
             "encoder",
-            ObsEncoderConfig(
+            dataclasses.replace(
+                enc,
                 point_channels=(16, 32),
                 point_out_dim=16,
-                point_layernorm=False,
                 state_hidden=(16,),
-                state_out_dim=0,
+                state_out_dim=min(enc.state_out_dim, 16),
             ),
         )
         return cls(**kwargs)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ..base import PolicyConfig
 from ..components import ObsEncoderConfig, SchedulerConfig, UNetConfig
+from ..dp.config import DPConfig
 
 __all__ = ["DP3Config"]
 
@@ -33,8 +33,10 @@ def _dp3_scheduler() -> SchedulerConfig:
 
 
 @dataclass(kw_only=True)
-class DP3Config(PolicyConfig):
-    """``dp3``: point cloud + proprio, DDIM 10 steps, predicts the clean sample.
+class DP3Config(DPConfig):
+    """``dp3``: point cloud + proprio, DDIM 10 steps, predicts the clean sample. Diffusion
+    Policy's config with DP3's defaults (``tiny`` / ``cpu`` presets and the horizon check are
+    inherited).
 
     Sub-configs: ``unet`` (DP3's widths 512/1024/2048; :meth:`cpu` uses 64/128/256),
     ``encoder``, ``scheduler``.
@@ -53,33 +55,3 @@ class DP3Config(PolicyConfig):
                 f"{self.obs_keys=} must contain 'point_cloud' (dp3 is a point-cloud "
                 "policy; use dp for state-only)"
             )
-        if self.horizon % self.unet.time_divisor:
-            raise ValueError(
-                f"{self.horizon=} must be a multiple of {self.unet.time_divisor} "
-                f"(2 ** (len(unet.down_dims) - 1), {self.unet.down_dims=})"
-            )
-
-    @classmethod
-    def tiny(cls, **kwargs) -> DP3Config:
-        """Test sizes: U-Net (16, 32), step embedding 16, small encoders, 4 sampling steps."""
-        sched = _dp3_scheduler()
-        sched.num_inference_steps = 4
-        kwargs.setdefault("scheduler", sched)
-        kwargs.setdefault("unet", UNetConfig(down_dims=(16, 32), step_embed_dim=16))
-        kwargs.setdefault(
-            "encoder",
-            ObsEncoderConfig(
-                point_channels=(16, 32),
-                point_out_dim=16,
-                point_layernorm=True,
-                state_hidden=(16,),
-                state_out_dim=16,
-            ),
-        )
-        return cls(**kwargs)
-
-    @classmethod
-    def cpu(cls, **kwargs) -> DP3Config:
-        """The small CPU preset (U-Net 64/128/256)."""
-        kwargs.setdefault("unet", UNetConfig.cpu())
-        return cls(**kwargs)
