@@ -13,7 +13,7 @@ RUNS := runs
 MINUTES_BASELINE ?= 20
 MINUTES_EQUIBOT ?= 30
 EPISODES ?= 100
-HARD_TASK ?= stack_blocks
+HARD_TASK ?= open_drawer
 
 .PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot
 
@@ -49,14 +49,17 @@ repro: repro-envs repro-baselines repro-equibot
 repro-envs: $(STAMP)
 	$(BIN)/python -m equimanip.envs.verify
 
-# clouds cropped above the table (objects, fixtures, gripper), as in the EquiBot / DP3 papers
-$(RUNS)/%_10.zarr: $(STAMP)
-	$(EQ) collect --task $* --setting canonical --episodes 10 --no-table-points --out $@
+# 256-point clouds cropped above the table (objects, fixtures, gripper), as in the EquiBot / DP3
+# papers; rebuilt when the tasks change (a store from older task definitions is stale)
+$(RUNS)/%_10.zarr: $(STAMP) src/equimanip/envs/tasks.py
+	rm -rf $@
+	$(EQ) collect --task $* --setting canonical --episodes 10 --no-table-points --n-points 256 \
+	  --out $@
 
 # dp3 on 10 canonical demos, evaluated in canonical / se3 / sim3
 repro-baselines: $(RUNS)/pick_place_10.zarr
-	$(EQ) train --policy dp3 --preset cpu --warmup 100 --data $< --out $(RUNS)/dp3_pick_place \
-	  --minutes $(MINUTES_BASELINE) --no-progress
+	$(EQ) train --policy dp3 --preset cpu --batch-size 32 --lr 3e-4 --warmup 200 --data $< \
+	  --out $(RUNS)/dp3_pick_place --minutes $(MINUTES_BASELINE) --no-progress
 	$(EQ) eval --run $(RUNS)/dp3_pick_place --settings canonical,se3,sim3 \
 	  --episodes $(EPISODES) --workers 2 --no-progress
 

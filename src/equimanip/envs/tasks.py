@@ -137,20 +137,26 @@ def _bin(name: str, xy, yaw: float, half: float = 0.075, wall_h: float = 0.03) -
 
 
 class PickPlace(Task):
-    """Put the named block (one of two) into the bin."""
+    """Put the block into the bin: one block, one bin, each in its own 20 × 10 cm region.
+
+    Single-object and geometric on purpose: a policy that sees only xyz points and proprio
+    (DP3, EquiBot) can tell what to pick; the ranges follow Meta-World's pick-place (object and
+    goal in separate 20 × 10 cm boxes), which is what ten demonstrations can cover. The pose
+    variation ten demos cannot cover is the se3 / sim3 settings' job.
+    """
 
     name = "pick_place"
     max_steps = 120
 
     def build(self, scene, rng):
-        cols = list(rng.choice(list(COLORS), 2, replace=False))
-        b, d, bin_xy = _place(rng, 3, [[0], [0.12], [0.22, 0.18]])
+        col = str(rng.choice(list(COLORS)))
+        b = np.array([rng.uniform(-0.10, 0.10), rng.uniform(-0.16, -0.06)])
+        bin_xy = np.array([rng.uniform(-0.10, 0.10), rng.uniform(0.08, 0.18)])
         scene.bodies += [
-            _block("target", b, rng.uniform(-math.pi / 4, math.pi / 4), cols[0]),
-            _block("distractor", d, rng.uniform(-math.pi / 4, math.pi / 4), cols[1]),
-            _bin("bin", bin_xy, rng.uniform(-math.pi, math.pi)),
+            _block("target", b, rng.uniform(-math.pi / 6, math.pi / 6), col),
+            _bin("bin", bin_xy, rng.uniform(-math.pi / 4, math.pi / 4)),
         ]
-        return {"color": cols[0], "objects": ["target", "distractor"]}
+        return {"color": col, "objects": ["target"]}
 
     def instruction(self, spec):
         return f"put the {spec['color']} block in the bin"

@@ -35,7 +35,7 @@ def _dp3_scheduler() -> SchedulerConfig:
 @dataclass(kw_only=True)
 class DP3Config(DPConfig):
     """``dp3``: point cloud + proprio, DDIM 10 steps, predicts the clean sample. Diffusion
-    Policy's config with DP3's defaults (``tiny`` / ``cpu`` presets and the horizon check are
+    Policy's config with DP3's defaults (window 2 / 4 / 3) (``tiny`` / ``cpu`` presets and the horizon check are
     inherited).
 
     Sub-configs: ``unet`` (DP3's widths 512/1024/2048; :meth:`cpu` uses 64/128/256),
@@ -43,6 +43,10 @@ class DP3Config(DPConfig):
     """
 
     name: str = "dp3"
+    # DP3's own window (its released config): 2 observed steps, a 4-step chunk, 3 executed,
+    # so the policy re-plans every 0.3 s; Diffusion Policy's 16 / 8 is DPConfig's default
+    horizon: int = 4
+    n_action_steps: int = 3
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos")
     unet: UNetConfig = field(default_factory=_dp3_unet)
     encoder: ObsEncoderConfig = field(default_factory=_dp3_encoder)

@@ -25,7 +25,7 @@ class EquiBotConfig(PolicyConfig):
             indices (a choice independent of the coordinates, so still exactly equivariant);
             0 = all points. The encoder's per-edge layer is the training cost on a CPU.
         widths: U-Net vector channels per level (paper 256/512/1024).
-        scalar_widths: U-Net scalar channels per level (empty: widths // 4, at least 8).
+        scalar_widths: U-Net scalar channels per level (empty: widths // 2, at least 8).
         kernel_size: U-Net temporal kernel (odd).
         step_embed_dim: diffusion-step embedding width (even).
         scheduler: the shared diffusion sampler (diffusers DDPM / DDIM): the paper uses DDPM
@@ -123,7 +123,7 @@ class EquiBotConfig(PolicyConfig):
 
     @property
     def unet_scalar_widths(self) -> tuple[int, ...]:
-        return self.scalar_widths or tuple(max(8, w // 4) for w in self.widths)
+        return self.scalar_widths or tuple(max(8, w // 2) for w in self.widths)
 
 
 PRESETS: dict[str, dict] = {

@@ -10,7 +10,8 @@ They meet only through invariants: ``s += W <v, u(v)>`` (the projection of every
 on a learned unit direction, an invariant) and ``v *= sigmoid(W' s)`` (invariant gating).
 Conditioning: an invariant vector ``cond`` (b, d) (step embedding + invariant observation
 features) gives per-channel FiLM scales for both streams and the scalar shift; an equivariant
-vector set ``cond_vec`` (b, e, 3) gives the vector FiLM shift through :class:`VNLinear`.
+vector set ``cond_vec`` (b, e, 3) gives the vector FiLM shift through a vector-neuron MLP whose
+hidden channels ``cond`` scales.
 So ``net(R v, s, R cond_vec, cond) = (R v', s')``: SO(3)-equivariant. Scale and translation are
 removed before (canonicalisation), so non-homogeneous scalar layers are fine.
 """
@@ -74,22 +75,33 @@ class _ConvBlock(nn.Module):
 
 
 class _FiLM(nn.Module):
-    """Vector FiLM: v * gamma(cond) + VNLinear(cond_vec); scalar FiLM: s * gamma' + beta'."""
+    """FiLM of both streams from the conditions.
+
+    Vector shift: a one-hidden-layer vector-neuron MLP of ``cond_vec`` whose hidden channels are
+    scaled by the invariant ``cond`` (step embedding included), so that the shift depends on the
+    diffusion step and on the invariants as Diffusion Policy's FiLM does (a plain linear map of
+    ``cond_vec`` would add the same shift at every step). Vector scale, scalar scale and shift:
+    a linear map of ``Mish(cond)``. Invariant scalings of vector channels keep it equivariant.
+    """
 
     def __init__(self, c: int, cs: int, cond_dim: int, cond_vec: int) -> None:
         super().__init__()
         self.c, self.cs = c, cs
-        self.mlp = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, c + 2 * cs))
-        self.vbias = VNLinear(cond_vec, c)
+        self.mlp = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c + 2 * cs))
+        self.vin = VNLinear(cond_vec, c)
+        self.vact = VNLeakyReLU(c, 0.2)
+        self.vout = VNLinear(c, c)
 
     def forward(self, cond: Tensor, cond_vec: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """-> vector scale (b, c, 1, 1), vector shift (b, c, 3, 1), scalar scale and shift
         (b, cs, 1)."""
-        p = self.mlp(cond)  # (b, c + 2 cs), invariant
-        vscale = p[:, : self.c, None, None]
-        sscale = p[:, self.c : self.c + self.cs, None]
-        sbias = p[:, self.c + self.cs :, None]
-        vbias = self.vbias(cond_vec)[..., None]  # equivariant
+        c, cs = self.c, self.cs
+        p = self.mlp(cond)  # (b, 2 c + 2 cs), invariant
+        vscale = p[:, :c, None, None]
+        sscale = p[:, c : c + cs, None]
+        sbias = p[:, c + cs : c + 2 * cs, None]
+        hidden = self.vin(cond_vec) * (1 + p[:, c + 2 * cs :, None])  # (b, c, 3)
+        vbias = self.vout(self.vact(hidden))[..., None]  # equivariant
         return vscale, vbias, sscale, sbias
 
 
@@ -142,7 +154,7 @@ class VecConditionalUnet1d(nn.Module):
 
     Args:
         widths: vector channels per level (paper 256/512/1024).
-        scalar_widths: scalar channels per level (default: widths // 4, at least 8).
+        scalar_widths: scalar channels per level (default: widths // 2, at least 8).
     """
 
     def __init__(
@@ -159,7 +171,7 @@ class VecConditionalUnet1d(nn.Module):
         super().__init__()
         widths = tuple(widths)
         if scalar_widths is None:
-            scalar_widths = tuple(max(8, w // 4) for w in widths)
+            scalar_widths = tuple(max(8, w // 2) for w in widths)
         scalar_widths = tuple(scalar_widths)
         if not widths or len(scalar_widths) != len(widths) or min(widths + scalar_widths) < 1:
             raise ValueError(
