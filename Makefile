@@ -65,9 +65,15 @@ repro-baselines: $(RUNS)/pick_place_10.zarr
 
 repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 	for task in pick_place $(HARD_TASK); do \
-	  $(EQ) train --policy equibot --preset cpu --batch-size 32 --warmup 100 \
+	  $(EQ) train --policy equibot --preset cpu --batch-size 32 --lr 3e-4 --warmup 200 \
 	    --data $(RUNS)/$${task}_10.zarr \
 	    --out $(RUNS)/equibot_$$task --minutes $(MINUTES_EQUIBOT) --no-progress && \
 	  $(EQ) eval --run $(RUNS)/equibot_$$task --settings canonical,se3,sim3 \
 	    --episodes $(EPISODES) --workers 2 --no-progress || exit 1; \
 	done
+	# dp3 beside it on the harder task (pick_place's dp3 is repro-baselines)
+	$(EQ) train --policy dp3 --preset cpu --batch-size 32 --lr 3e-4 --warmup 200 \
+	  --data $(RUNS)/$(HARD_TASK)_10.zarr --out $(RUNS)/dp3_$(HARD_TASK) \
+	  --minutes $(MINUTES_BASELINE) --no-progress
+	$(EQ) eval --run $(RUNS)/dp3_$(HARD_TASK) --settings canonical,se3,sim3 \
+	  --episodes $(EPISODES) --workers 2 --no-progress

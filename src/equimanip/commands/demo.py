@@ -34,9 +34,9 @@ class Args:
     out: Path = Path("runs/demo")
     task: str = "pick_place"
     demos: int = 10
-    n_points: int = 512
+    n_points: int = 256
     minutes: float = 7.0
-    batch_size: int = 64
+    batch_size: int = 32
     settings: str = "canonical,se3"
     episodes: int = 20
     workers: int = 2

@@ -35,8 +35,8 @@ def _dp3_scheduler() -> SchedulerConfig:
 @dataclass(kw_only=True)
 class DP3Config(DPConfig):
     """``dp3``: point cloud + proprio, DDIM 10 steps, predicts the clean sample. Diffusion
-    Policy's config with DP3's defaults (window 2 / 4 / 3) (``tiny`` / ``cpu`` presets and the horizon check are
-    inherited).
+    Policy's config with DP3's defaults, window 2 / 4 / 3 included (``tiny`` / ``cpu`` presets
+    and the horizon check are inherited).
 
     Sub-configs: ``unet`` (DP3's widths 512/1024/2048; :meth:`cpu` uses 64/128/256),
     ``encoder``, ``scheduler``.
