@@ -39,6 +39,16 @@ def test_builtin_baselines_registered():
     assert {"dp", "dp3"} <= set(NAMES)
 
 
+def test_each_baseline_keeps_its_papers_window():
+    # (n_obs_steps, horizon, n_action_steps): Diffusion Policy 2/16/8, DP3's released config 2/4/3
+    windows = {
+        n: (c.n_obs_steps, c.horizon, c.n_action_steps)
+        for n in ("dp", "dp3")
+        for c in [config_class(n).cpu()]
+    }
+    assert windows == {"dp": (2, 16, 8), "dp3": (2, 4, 3)}
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_builds_and_takes_a_training_step(name, store):
     policy = tiny_policy(name, store)
