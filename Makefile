@@ -14,6 +14,8 @@ MINUTES_BASELINE ?= 20
 MINUTES_EQUIBOT ?= 30
 EPISODES ?= 100
 HARD_TASK ?= open_drawer
+# the CPU training recipe every repro run uses (README "Measured")
+RECIPE := --preset cpu --batch-size 32 --lr 3e-4 --warmup 200 --no-progress
 
 .PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot
 
@@ -58,22 +60,20 @@ $(RUNS)/%_10.zarr: $(STAMP) src/equimanip/envs/tasks.py
 
 # dp3 on 10 canonical demos, evaluated in canonical / se3 / sim3
 repro-baselines: $(RUNS)/pick_place_10.zarr
-	$(EQ) train --policy dp3 --preset cpu --batch-size 32 --lr 3e-4 --warmup 200 --data $< \
-	  --out $(RUNS)/dp3_pick_place --minutes $(MINUTES_BASELINE) --no-progress
+	$(EQ) train --policy dp3 $(RECIPE) --data $< --out $(RUNS)/dp3_pick_place \
+	  --minutes $(MINUTES_BASELINE)
 	$(EQ) eval --run $(RUNS)/dp3_pick_place --settings canonical,se3,sim3 \
 	  --episodes $(EPISODES) --workers 2 --no-progress
 
 repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 	for task in pick_place $(HARD_TASK); do \
-	  $(EQ) train --policy equibot --preset cpu --batch-size 32 --lr 3e-4 --warmup 200 \
-	    --data $(RUNS)/$${task}_10.zarr \
-	    --out $(RUNS)/equibot_$$task --minutes $(MINUTES_EQUIBOT) --no-progress && \
+	  $(EQ) train --policy equibot $(RECIPE) --data $(RUNS)/$${task}_10.zarr \
+	    --out $(RUNS)/equibot_$$task --minutes $(MINUTES_EQUIBOT) && \
 	  $(EQ) eval --run $(RUNS)/equibot_$$task --settings canonical,se3,sim3 \
 	    --episodes $(EPISODES) --workers 2 --no-progress || exit 1; \
 	done
 	# dp3 beside it on the harder task (pick_place's dp3 is repro-baselines)
-	$(EQ) train --policy dp3 --preset cpu --batch-size 32 --lr 3e-4 --warmup 200 \
-	  --data $(RUNS)/$(HARD_TASK)_10.zarr --out $(RUNS)/dp3_$(HARD_TASK) \
-	  --minutes $(MINUTES_BASELINE) --no-progress
+	$(EQ) train --policy dp3 $(RECIPE) --data $(RUNS)/$(HARD_TASK)_10.zarr \
+	  --out $(RUNS)/dp3_$(HARD_TASK) --minutes $(MINUTES_BASELINE)
 	$(EQ) eval --run $(RUNS)/dp3_$(HARD_TASK) --settings canonical,se3,sim3 \
 	  --episodes $(EPISODES) --workers 2 --no-progress

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from ..base import PolicyConfig
 from ..components import SchedulerConfig
+from .unet import default_scalar_widths
 
 __all__ = ["EquiBotConfig", "PRESETS", "equibot_preset"]
 
@@ -123,7 +124,7 @@ class EquiBotConfig(PolicyConfig):
 
     @property
     def unet_scalar_widths(self) -> tuple[int, ...]:
-        return self.scalar_widths or tuple(max(8, w // 2) for w in self.widths)
+        return self.scalar_widths or default_scalar_widths(self.widths)
 
 
 PRESETS: dict[str, dict] = {

@@ -24,9 +24,14 @@ from torch import Tensor, nn
 
 from ...nn._vector_neurons import VecConv1d, VNLayout, VNLeakyReLU, VNLinear, vn_dot
 
-__all__ = ["VecConditionalUnet1d"]
+__all__ = ["VecConditionalUnet1d", "default_scalar_widths"]
 
 _EPS = 1e-12
+
+
+def default_scalar_widths(widths: tuple[int, ...]) -> tuple[int, ...]:
+    """Scalar channels per level when none are given: half the vector channels, at least 8."""
+    return tuple(max(8, w // 2) for w in widths)
 
 
 def _groups(c: int) -> int:
@@ -171,7 +176,7 @@ class VecConditionalUnet1d(nn.Module):
         super().__init__()
         widths = tuple(widths)
         if scalar_widths is None:
-            scalar_widths = tuple(max(8, w // 2) for w in widths)
+            scalar_widths = default_scalar_widths(widths)
         scalar_widths = tuple(scalar_widths)
         if not widths or len(scalar_widths) != len(widths) or min(widths + scalar_widths) < 1:
             raise ValueError(
