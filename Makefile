@@ -14,8 +14,11 @@ MINUTES_BASELINE ?= 20
 MINUTES_EQUIBOT ?= 30
 EPISODES ?= 100
 HARD_TASK ?= open_drawer
-# the CPU training recipe every repro run uses (README "Measured")
-RECIPE := --preset cpu --batch-size 32 --lr 3e-4 --warmup 200 --no-progress
+# the CPU training recipe every repro run uses (README "Measured"); the learning rate per
+# policy (EquiBot's vector-neuron U-Net trains best at 1e-3, dp3's at 3e-4)
+RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
+LR_DP3 := 3e-4
+LR_EQUIBOT := 1e-3
 
 .PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot
 
@@ -53,27 +56,27 @@ repro-envs: $(STAMP)
 
 # 256-point clouds cropped above the table (objects, fixtures, gripper), as in the EquiBot / DP3
 # papers; rebuilt when the tasks change (a store from older task definitions is stale)
-$(RUNS)/%_10.zarr: $(STAMP) src/equimanip/envs/tasks.py
+$(RUNS)/%_10.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.py src/equimanip/data/collect.py
 	rm -rf $@
 	$(EQ) collect --task $* --setting canonical --episodes 10 --no-table-points --n-points 256 \
 	  --out $@
 
 # dp3 on 10 canonical demos, evaluated in canonical / se3 / sim3
 repro-baselines: $(RUNS)/pick_place_10.zarr
-	$(EQ) train --policy dp3 $(RECIPE) --data $< --out $(RUNS)/dp3_pick_place \
+	$(EQ) train --policy dp3 $(RECIPE) --lr $(LR_DP3) --data $< --out $(RUNS)/dp3_pick_place \
 	  --minutes $(MINUTES_BASELINE)
 	$(EQ) eval --run $(RUNS)/dp3_pick_place --settings canonical,se3,sim3 \
 	  --episodes $(EPISODES) --workers 2 --no-progress
 
 repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 	for task in pick_place $(HARD_TASK); do \
-	  $(EQ) train --policy equibot $(RECIPE) --data $(RUNS)/$${task}_10.zarr \
+	  $(EQ) train --policy equibot $(RECIPE) --lr $(LR_EQUIBOT) --data $(RUNS)/$${task}_10.zarr \
 	    --out $(RUNS)/equibot_$$task --minutes $(MINUTES_EQUIBOT) && \
 	  $(EQ) eval --run $(RUNS)/equibot_$$task --settings canonical,se3,sim3 \
 	    --episodes $(EPISODES) --workers 2 --no-progress || exit 1; \
 	done
-	# dp3 beside it on the harder task (pick_place's dp3 is repro-baselines)
-	$(EQ) train --policy dp3 $(RECIPE) --data $(RUNS)/$(HARD_TASK)_10.zarr \
-	  --out $(RUNS)/dp3_$(HARD_TASK) --minutes $(MINUTES_BASELINE)
+	# dp3 beside it on the harder task, for as long (pick_place's dp3 is repro-baselines)
+	$(EQ) train --policy dp3 $(RECIPE) --lr $(LR_DP3) --data $(RUNS)/$(HARD_TASK)_10.zarr \
+	  --out $(RUNS)/dp3_$(HARD_TASK) --minutes $(MINUTES_EQUIBOT)
 	$(EQ) eval --run $(RUNS)/dp3_$(HARD_TASK) --settings canonical,se3,sim3 \
 	  --episodes $(EPISODES) --workers 2 --no-progress

@@ -39,6 +39,7 @@ def test_layout_keys_shapes_dtypes(store2: Path) -> None:
     expect = {
         "point_cloud": ((t, 64, 3), np.float32),
         "agent_pos": ((t, 13), np.float32),
+        "gravity": ((t, 3), np.float32),
         "action": ((t, 10), np.float32),
         "wrist_rgb": ((t, 84, 84, 3), np.uint8),
     }
@@ -107,6 +108,7 @@ def _fake_episode(env, seed, *, noise=0.0):
     arrays = {
         "point_cloud": np.full((t, 64, 3), seed, np.float32),
         "agent_pos": np.full((t, 13), seed, np.float32),
+        "gravity": np.tile(np.float32([0, 0, -1]), (t, 1)),
         "action": np.full((t, 10), seed, np.float32),
         "state": np.full((t, 14), seed, np.float32),
     }
@@ -117,6 +119,23 @@ def _fake_episode(env, seed, *, noise=0.0):
         "transform": np.eye(4).tolist(),
     }
     return arrays, info
+
+
+def test_append_with_another_layout_is_refused_before_collecting(
+    store2: Path, tmp_path: Path, monkeypatch
+) -> None:
+    import shutil
+
+    out = tmp_path / "m.zarr"
+    shutil.copytree(store2, out)
+    calls = []
+    monkeypatch.setattr(collect_mod, "collect_episode", lambda *a, **k: calls.append(1))
+    with pytest.raises(ValueError, match="n_points=32"):
+        main(_args(out, episodes=1, append=True, wrist_rgb=True, n_points=32))
+    with pytest.raises(ValueError, match="keys"):
+        main(_args(out, episodes=1, append=True, wrist_rgb=False))
+    assert calls == []
+    assert ReplayStore.open(out).n_episodes == 2
 
 
 def test_failed_episodes_are_never_written(tmp_path: Path, monkeypatch) -> None:

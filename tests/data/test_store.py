@@ -28,7 +28,7 @@ def test_round_trip(tmp_path):
     eps, meta = make_synthetic_episodes(3, 10, 16, seed=1)
     path = write_store(tmp_path / "d.zarr", eps, meta)
     s = ReplayStore.open(path)
-    assert s.keys() == ["action", "agent_pos", "point_cloud"]
+    assert s.keys() == ["action", "agent_pos", "gravity", "point_cloud"]
     np.testing.assert_array_equal(s.episode_ends, [10, 20, 30])
     assert s.n_episodes == 3 and s.n_steps == 30
     for i, ep in enumerate(eps):

@@ -63,6 +63,7 @@ def test_reset_observation_in_space(task):
     assert env.observation_space.contains(obs), {k: getattr(v, "shape", v) for k, v in obs.items()}
     assert isinstance(obs["instruction"], str) and len(obs["instruction"]) > 5
     assert obs["agent_pos"].shape == (13,)
+    np.testing.assert_allclose(obs["gravity"], [0.0, 0.0, -1.0], atol=1e-7)  # canonical: -z
     assert obs["state"].shape == (7 * len(env.object_names),)
     np.testing.assert_allclose(obs["agent_pos"][12], 1.0, atol=0.05)  # fingers start open
     m = env.model
@@ -126,7 +127,7 @@ def test_workspace_bounds_and_transform_helpers():
 
 
 def test_observation_maps_by_g():
-    """agent_pos and the point cloud of the moved scene are g applied to the canonical ones."""
+    """agent_pos, gravity and the point cloud of the moved scene are g applied to the canonical ones."""
     g = sample_transform("sim3", 11)
     a = make("pick_place", seed=1, obs_mode="pc", n_points=256)
     b = make("pick_place", seed=1, transform=g, obs_mode="pc", n_points=256)
@@ -139,6 +140,12 @@ def test_observation_maps_by_g():
         g.apply_agent_pos(pa),
         atol=1e-5 * max(s, 1.0),
         rtol=1e-5,
+    )
+    torch.testing.assert_close(  # gravity is a direction: it rotates, never scales or shifts
+        torch.from_numpy(ob["gravity"]).double(),
+        g.apply_directions(torch.from_numpy(oa["gravity"]).double()),
+        atol=1e-6,
+        rtol=0,
     )
     assert ob["point_cloud"].shape == (256, 3)
     pc = torch.from_numpy(oa["point_cloud"]).double()

@@ -18,6 +18,7 @@ from equimanip.testing import (
     Action,
     AgentPos,
     Custom,
+    Direction,
     Invariant,
     Point,
     PointCloud,
@@ -55,7 +56,9 @@ def _batch(b=B, seed=0, dtype=torch.float64):
         ],
         -1,
     )
-    return {"obs/point_cloud": pc, "obs/agent_pos": agent, "action": act}
+    down = torch.randn(b, 1, 3, generator=gen, dtype=dtype)  # any direction: rotated scenes
+    gravity = (down / down.norm(dim=-1, keepdim=True)).expand(b, T, 3)
+    return {"obs/point_cloud": pc, "obs/agent_pos": agent, "obs/gravity": gravity, "action": act}
 
 
 def _fitted(cfg=None, seed=0):
@@ -164,13 +167,14 @@ def test_denoiser_sim3_float64(options):
     x = torch.randn(B, H, 10, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     steps = torch.tensor([3, 71])
 
-    def eps(pc, agent, x):
-        return pol.predict_noise({"point_cloud": pc, "agent_pos": agent}, x, steps)
+    def eps(pc, agent, gravity, x):
+        obs = {"point_cloud": pc, "agent_pos": agent, "gravity": gravity}
+        return pol.predict_noise(obs, x, steps)
 
     assert_equivariant(
         eps,
-        (data["obs/point_cloud"], data["obs/agent_pos"], x),
-        (PointCloud(), AgentPos(), _rot_vectors_of(3)),
+        (data["obs/point_cloud"], data["obs/agent_pos"], data["obs/gravity"], x),
+        (PointCloud(), AgentPos(), Direction(), _rot_vectors_of(3)),
         _rot_vectors_of(3),
         dtypes=(torch.float64,),
         tol=1e-9,
@@ -186,15 +190,16 @@ def test_predict_action_same_seed_is_sim3_equivariant_float32(kind, steps):
     pol = _fitted(_tiny(scheduler=sched)).float()
     data = _batch(dtype=torch.float32)
 
-    def act(pc, agent):
+    def act(pc, agent, gravity):
         gen = torch.Generator().manual_seed(7)  # the same noise seed for obs and g·obs
-        return pol.predict_action({"obs/point_cloud": pc, "obs/agent_pos": agent}, gen)
+        obs = {"obs/point_cloud": pc, "obs/agent_pos": agent, "obs/gravity": gravity}
+        return pol.predict_action(obs, gen)
 
     n = 4 if kind == "ddim" else 2
     assert_equivariant(
         act,
-        (data["obs/point_cloud"].float(), data["obs/agent_pos"].float()),
-        (PointCloud(), AgentPos()),
+        (data["obs/point_cloud"], data["obs/agent_pos"], data["obs/gravity"]),
+        (PointCloud(), AgentPos(), Direction()),
         Action(),
         dtypes=(torch.float32,),
         tol=1e-5,
@@ -215,15 +220,16 @@ def test_noise_in_world_axes_breaks_the_same_seed_check(monkeypatch):
     monkeypatch.setattr(pol, "condition", world_axes)
     data = _batch(dtype=torch.float32)
 
-    def act(pc, agent):
+    def act(pc, agent, gravity):
         gen = torch.Generator().manual_seed(7)
-        return pol.predict_action({"obs/point_cloud": pc, "obs/agent_pos": agent}, gen)
+        obs = {"obs/point_cloud": pc, "obs/agent_pos": agent, "obs/gravity": gravity}
+        return pol.predict_action(obs, gen)
 
     with pytest.raises(AssertionError, match="not equivariant"):
         assert_equivariant(
             act,
-            (data["obs/point_cloud"], data["obs/agent_pos"]),
-            (PointCloud(), AgentPos()),
+            (data["obs/point_cloud"], data["obs/agent_pos"], data["obs/gravity"]),
+            (PointCloud(), AgentPos(), Direction()),
             Action(),
             dtypes=(torch.float32,),
             **{**SIM3, "n_elements": 2},
@@ -299,7 +305,30 @@ def test_bad_input_raises_before_the_network(monkeypatch):
         pol.predict_action(_obs(**{"obs/agent_pos": agent}))
     with pytest.raises(ValueError, match="point_cloud"):
         pol.predict_action({"obs/agent_pos": agent})
+    down = _batch()["obs/gravity"].clone()
+    with pytest.raises(ValueError, match="gravity.*zero"):
+        pol.predict_action(_obs(**{"obs/gravity": 0.0 * down}))
+    with pytest.raises(ValueError, match="gravity"):
+        pol.predict_action(_obs(**{"obs/gravity": down[..., :2]}))
+    with pytest.raises(ValueError, match="gravity"):
+        pol.predict_action({k: v for k, v in _obs().items() if k != "obs/gravity"})
     assert calls == []
+
+
+def test_gravity_is_observed_and_optional():
+    """Gravity enters the network (a changed "down" changes the noise prediction), and a policy
+    configured without it needs no gravity key."""
+    pol = _fitted()
+    obs = {k: v for k, v in _batch().items() if k.startswith("obs/")}
+    x = torch.randn(B, H, 10, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    steps = torch.tensor([3, 71])
+    flipped = {**obs, "obs/gravity": -obs["obs/gravity"]}
+    blind = _fitted(_tiny(obs_keys=("point_cloud", "agent_pos")))
+    without = {k: v for k, v in obs.items() if k != "obs/gravity"}
+    with torch.no_grad():
+        diff = (pol.predict_noise(obs, x, steps) - pol.predict_noise(flipped, x, steps)).abs()
+        assert float(diff.max()) > 1e-6
+        assert blind.predict_noise(without, x, steps).shape == (B, H, 10)
 
 
 def test_unfitted_policy_raises():
@@ -323,5 +352,7 @@ def test_config_presets_and_invariants():
         EquiBotConfig(horizon=10, widths=(8, 16, 32))
     with pytest.raises(ValueError, match="obs_keys"):
         EquiBotConfig(obs_keys=("agent_pos",))
+    with pytest.raises(ValueError, match="wrist_rgb"):
+        EquiBotConfig(obs_keys=("point_cloud", "agent_pos", "wrist_rgb"))
     with pytest.raises(ValueError, match="kernel_size"):
         EquiBotConfig(kernel_size=4)

@@ -99,7 +99,7 @@ def collect_episode(env, seed: int, *, noise: float = 0.0) -> tuple[dict, dict] 
     u = env.unwrapped
     obs, _ = env.reset(seed=seed)
     expert = u.expert(noise=noise, seed=seed)
-    keys = [k for k in ("point_cloud", "agent_pos", "wrist_rgb", "state") if k in obs]
+    keys = [k for k in ("point_cloud", "agent_pos", "gravity", "wrist_rgb", "state") if k in obs]
     rec: dict[str, list] = {k: [] for k in (*keys, "action")}
     keyframes, names = [], []
     t = 0
@@ -118,7 +118,7 @@ def collect_episode(env, seed: int, *, noise: float = 0.0) -> tuple[dict, dict] 
     if not u.is_success():
         return None
     arrays = {k: np.stack(v) for k, v in rec.items()}
-    for k in ("point_cloud", "agent_pos", "action", "state"):
+    for k in ("point_cloud", "agent_pos", "gravity", "action", "state"):
         if k in arrays:
             arrays[k] = arrays[k].astype(np.float32)
     if "wrist_rgb" in arrays:
@@ -130,6 +130,26 @@ def collect_episode(env, seed: int, *, noise: float = 0.0) -> tuple[dict, dict] 
         "transform": u.scene_transform.as_matrix().double().numpy().tolist(),
     }
     return arrays, info
+
+
+def _check_append_matches(old, args: Args) -> None:
+    """Refuse (before collecting anything) to append episodes whose layout would differ from
+    the store's: cloud size, table points, wrist images, or keys from an older collector."""
+    attrs = old.attrs
+    for field, value in (("n_points", args.n_points), ("table_points", args.table_points)):
+        if field in attrs and attrs[field] != value:
+            raise ValueError(
+                f"append: {field}={value!r} but {str(args.out)!r} was collected with "
+                f"{field}={attrs[field]!r}; pass --{field.replace('_', '-')} to match"
+            )
+    expected = {"point_cloud", "agent_pos", "gravity", "action", "state"}
+    expected |= {"wrist_rgb"} if args.wrist_rgb else set()
+    if set(old.keys()) != expected:
+        raise ValueError(
+            f"append: {str(args.out)!r} has keys {old.keys()}, new episodes would have "
+            f"{sorted(expected)} (another --wrist-rgb, or a store from an older collector): "
+            "collect into a new store"
+        )
 
 
 def main(args: Args) -> int:
@@ -147,6 +167,7 @@ def main(args: Args) -> int:
         old = ReplayStore.open(out)
         n_old = old.n_episodes
         old_attrs = dict(old.attrs)
+        _check_append_matches(old, args)
         for key in _PER_EPISODE:  # stores not written by collect: pad their per-episode lists
             if len(old_attrs.get(key, [])) != n_old:
                 old_attrs[key] = [None] * n_old

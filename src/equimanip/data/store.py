@@ -10,8 +10,8 @@ Layout (zarr v2 format, readable by zarr 2 and 3 and by diffusion_policy / DP3 /
       meta/attrs.json                     optional, JSON metadata (task, settings, seeds, ...)
 
 Keys used by equimanip (world frame, metres, float32; see docs/conventions.md):
-``point_cloud`` (T, N, 3[+3]), ``agent_pos`` (T, 13), ``action`` (T, 10), ``wrist_rgb``
-(T, H, W, 3) uint8. Step t holds the observation before action t.
+``point_cloud`` (T, N, 3[+3]), ``agent_pos`` (T, 13), ``gravity`` (T, 3) unit direction,
+``action`` (T, 10), ``wrist_rgb`` (T, H, W, 3) uint8. Step t holds the observation before action t.
 
 Datasets here are small: a reader loads each array into memory on first access.
 """

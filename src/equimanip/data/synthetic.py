@@ -2,7 +2,8 @@
 
 Each episode: a box at a random table position; the gripper moves from a random start to the
 box, closes, and lifts. ``point_cloud`` samples the box surface and the table; ``agent_pos``
-follows ``action`` with a one-step lag. All world frame, metres, float32.
+follows ``action`` with a one-step lag; ``gravity`` is the unit "down" (0, 0, -1). All world
+frame, metres, float32.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def make_synthetic_episodes(
     wrist_rgb: tuple[int, int] | None = None,
     seed: int = 0,
 ) -> tuple[list[dict[str, np.ndarray]], dict]:
-    """Episodes ``[{point_cloud (T, n, 3|6), agent_pos (T, 13), action (T, 10)
+    """Episodes ``[{point_cloud (T, n, 3|6), agent_pos (T, 13), gravity (T, 3), action (T, 10)
     [, wrist_rgb (T, H, W, 3) uint8]}]`` and meta (instructions, keyframes, attrs)."""
     if n_episodes < 1 or episode_len < 4 or n_points < 8:
         raise ValueError(
@@ -88,6 +89,7 @@ def make_synthetic_episodes(
         ep = {
             "point_cloud": pc.astype(np.float32),
             "agent_pos": agent_pos.astype(np.float32),
+            "gravity": np.tile(np.float32([0.0, 0.0, -1.0]), (T, 1)),
             "action": action.astype(np.float32),
         }
         if wrist_rgb is not None:

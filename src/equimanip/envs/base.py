@@ -307,6 +307,12 @@ class EquiManipEnv(gym.Env):
         R = self.data.xmat[self._grip_id]
         return np.concatenate([p, R, [self.finger_opening()]]).astype(np.float32)
 
+    def gravity_direction(self) -> np.ndarray:
+        """(3,) float32 unit vector along gravity ("down"), world frame: it rotates with the
+        scene in ``se3`` / ``sim3`` (the model's gravity is s R g0)."""
+        g = np.asarray(self.model.opt.gravity, dtype=np.float64)
+        return (g / np.linalg.norm(g)).astype(np.float32)
+
     def state_vector(self) -> np.ndarray:
         """(7·k,) world position + quaternion (wxyz) of each object in `object_names`."""
         out = [np.concatenate([self.data.xpos[b], self.data.xquat[b]]) for b in self._obj_ids]
@@ -326,6 +332,7 @@ class EquiManipEnv(gym.Env):
     def _make_obs_space(self) -> gym.spaces.Dict:
         sp = {
             "agent_pos": gym.spaces.Box(-np.inf, np.inf, (13,), np.float32),
+            "gravity": gym.spaces.Box(-1.0, 1.0, (3,), np.float32),
             "state": gym.spaces.Box(-np.inf, np.inf, (7 * len(self.object_names),), np.float64),
             "instruction": gym.spaces.Text(256, charset=_CHARSET),
         }
@@ -339,6 +346,7 @@ class EquiManipEnv(gym.Env):
     def _obs(self) -> dict:
         obs = {
             "agent_pos": self.agent_pos(),
+            "gravity": self.gravity_direction(),
             "state": self.state_vector(),
             "instruction": self.instruction,
         }

@@ -195,7 +195,12 @@ class Policy(nn.Module):
     # ---------------------------------------------------------------- normalization
     def key_dims(self) -> dict[str, int]:
         """Last dimension of each normalized key (obs keys and ``"action"``)."""
-        dims = {"agent_pos": 13, "point_cloud": self.config.point_dim, "wrist_rgb": 3}
+        dims = {
+            "agent_pos": 13,
+            "gravity": 3,
+            "point_cloud": self.config.point_dim,
+            "wrist_rgb": 3,
+        }
         out = {}
         for k in self.config.obs_keys:
             if k not in dims:

@@ -13,6 +13,7 @@ action (10)    target position           position   0, 1, 2
 action         target x axis (R[:, 0])   direction  3, 4, 5
 action         target y axis (R[:, 1])   direction  6, 7, 8
 action         finger command (±1)       scalar     9
+gravity (3)    unit "down" direction     direction  0, 1, 2   (optional observation key)
 ============== ========================= ========== ====================================
 
 Kinds under a similarity g = (R, t, s) of the whole scene: position ``s R x + t``,
@@ -20,9 +21,9 @@ velocity ``s R v``, direction ``R d``, scalar unchanged. Canonicalisation with t
 ``c`` and scale ``σ`` of the latest observed point cloud: position ``(x - c) / σ``, velocity
 ``v / σ``, direction and scalar unchanged; the canonical vectors then only rotate with R.
 
-No gravity / "up" direction enters: it is not in the default observation, and the benchmark
-moves gravity with the scene, so a fixed world "up" would break the symmetry. The policy is
-equivariant to the whole scene, gravity included.
+Gravity is observed as a direction (its own key, not part of ``agent_pos``): the benchmark moves
+gravity with the scene, so it rotates like every other vector and the policy stays equivariant
+to the whole scene; it gives the network the "up" that lifting and placing are defined by.
 """
 
 from __future__ import annotations

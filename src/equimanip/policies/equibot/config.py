@@ -14,9 +14,13 @@ __all__ = ["EquiBotConfig", "PRESETS", "equibot_preset"]
 
 @dataclass(kw_only=True)
 class EquiBotConfig(PolicyConfig):
-    """SIM(3)-equivariant diffusion policy (EquiBot, CoRL 2024). Defaults = the "cpu" preset.
+    """SIM(3)-equivariant diffusion policy (EquiBot, CoRL 2024). The field defaults are the
+    "cpu" preset's sizes with every frame and point encoded; ``EquiBotConfig.cpu()`` /
+    ``.paper()`` give the presets (see PRESETS).
 
     Attributes:
+        obs_keys: "point_cloud" and "agent_pos", and "gravity" (the unit direction of gravity,
+            a vector input that rotates with the scene) unless left out.
         encoder_hidden: vector channels of the point encoder (paper 128).
         encoder_latent: vector channels of the equivariant latent (invariant latent: 3x).
         encoder_layers: [feature, global mean] blocks of the encoder (paper 4).
@@ -32,11 +36,12 @@ class EquiBotConfig(PolicyConfig):
         scheduler: the shared diffusion sampler (diffusers DDPM / DDIM): the paper uses DDPM
             with 100 steps in simulation and DDIM with 8 on the real robot.
         position_margin: the normaliser's scale for canonical positions is the largest canonical
-            norm seen when fitting times this margin (room for chunks reaching further).
+            norm seen when fitting times this margin (> 1 leaves room for chunks reaching
+            further, at the price of resolution; the sampler clips to the unit cube).
     """
 
     name: str = "equibot"
-    obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos")
+    obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
     encoder_hidden: int = 32
     encoder_latent: int = 16
     encoder_layers: int = 2
@@ -52,7 +57,7 @@ class EquiBotConfig(PolicyConfig):
             kind="ddim", num_train_timesteps=100, num_inference_steps=8
         )
     )
-    position_margin: float = 1.5
+    position_margin: float = 1.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -75,6 +80,12 @@ class EquiBotConfig(PolicyConfig):
             )
         if "point_cloud" not in self.obs_keys or "agent_pos" not in self.obs_keys:
             raise ValueError(f"{self.obs_keys=} must contain 'point_cloud' and 'agent_pos'")
+        extra = set(self.obs_keys) - {"point_cloud", "agent_pos", "gravity"}
+        if extra:
+            raise ValueError(
+                f"{self.obs_keys=}: equibot observes only 'point_cloud', 'agent_pos' and "
+                f"'gravity'; not {sorted(extra)}"
+            )
         if self.action_dim != 10:
             raise ValueError(f"{self.action_dim=} must be 10 (position + 6-D rotation + finger)")
         if not self.widths or min(self.widths) < 1:
@@ -128,14 +139,15 @@ class EquiBotConfig(PolicyConfig):
 
 
 PRESETS: dict[str, dict] = {
-    # small enough to train on 2 CPU cores: latest cloud only, at most 256 points
+    # small enough to train on 2 CPU cores: latest cloud only, at most 128 points (the encoder's
+    # per-edge layer costs 3.5x less than at 256 points)
     "cpu": dict(
         encoder_hidden=32,
         encoder_latent=16,
         encoder_layers=2,
         widths=(32, 64, 128),
         encode_all_frames=False,
-        encoder_points=256,
+        encoder_points=128,
         step_embed_dim=64,
         scheduler=dict(kind="ddim", num_train_timesteps=100, num_inference_steps=8),
     ),

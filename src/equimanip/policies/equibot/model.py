@@ -3,7 +3,8 @@
     point clouds (b, t, n, 3) ──SIM3Encoder──> centroid c, scale σ (latest frame),
                                                vector latents Z (b, F·L, 3), invariant z
     agent_pos (b, t, 13) ──canonicalise (c, σ)──> vectors (b, t, 3, 3), finger (b, t)
-    cond_vec = [Z, agent vectors]          (rotate with the scene)
+    gravity (b, t, 3) (optional obs key) ──> unit "down" direction of the latest step (b, 1, 3)
+    cond_vec = [Z, agent vectors, gravity] (rotate with the scene)
     cond     = [step embedding, z, finger, VNInvariant(cond_vec)]   (invariant)
     noisy canonical action (b, h, 10) ──VecConditionalUnet1d(cond, cond_vec)──> noise
     sampled canonical action ──decanonicalise (c, σ)──> world action (b, h, 10)
@@ -81,7 +82,10 @@ class EquiBotPolicy(Policy):
             hidden=c.encoder_hidden, latent=c.encoder_latent, layers=c.encoder_layers, k=c.knn_k
         )
         frames = c.n_obs_steps if c.encode_all_frames else 1
-        n_cond_vec = frames * c.encoder_latent + c.n_obs_steps * _N_AGENT_VEC
+        self.observes_gravity = "gravity" in c.obs_keys
+        n_cond_vec = (
+            frames * c.encoder_latent + c.n_obs_steps * _N_AGENT_VEC + int(self.observes_gravity)
+        )
         self.cond_readout = VNInvariant(n_cond_vec, frame=3)
         e = c.step_embed_dim
         self.step_embedding = SinusoidalEmbedding(e)
@@ -155,10 +159,11 @@ class EquiBotPolicy(Policy):
         self.normalizer.set_stats(stats)
 
     # ---------------------------------------------------------------- conditioning
-    def _obs(self, obs: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+    def _obs(self, obs: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
+        """-> point cloud (b, t, n, 3), agent_pos (b, t, 13), unit gravity (b, 1, 3) or None."""
         c = self.config
         out = []
-        for k in ("point_cloud", "agent_pos"):
+        for k in ("point_cloud", "agent_pos", "gravity")[: 2 + self.observes_gravity]:
             x = obs.get(f"obs/{k}", obs.get(k))
             if x is None:
                 raise ValueError(f"policy 'equibot' needs observation key {k!r}; got {sorted(obs)}")
@@ -168,7 +173,7 @@ class EquiBotPolicy(Policy):
                     f"...); got shape {tuple(x.shape)}"
                 )
             out.append(x)
-        pc, agent = out
+        pc, agent = out[:2]
         if pc.ndim != 4 or pc.shape[-1] < 3:
             raise ValueError(
                 f"observation 'point_cloud' must be (b, t, n, 3[+k]); got {tuple(pc.shape)}"
@@ -179,12 +184,31 @@ class EquiBotPolicy(Policy):
             )
         _check_finite(agent, "agent_pos")
         dtype = self.encoder.edge.weight.dtype
-        return pc[..., :3].to(dtype), agent.to(dtype)
+        return pc[..., :3].to(dtype), agent.to(dtype), self._gravity(out[2:], dtype)
+
+    @staticmethod
+    def _gravity(found: list[Tensor], dtype: torch.dtype) -> Tensor | None:
+        """The latest step's gravity (b, t, 3) as a unit direction (b, 1, 3) (a direction:
+        canonicalisation leaves it unchanged)."""
+        if not found:
+            return None
+        g = found[0]
+        if g.ndim != 3 or g.shape[-1] != 3:
+            raise ValueError(f"observation 'gravity' must be (b, t, 3); got {tuple(g.shape)}")
+        _check_finite(g, "gravity")
+        g = g[:, -1:].to(dtype)
+        norm = g.norm(dim=-1, keepdim=True)
+        if bool((norm < 1e-6).any()):
+            raise ValueError(
+                f"observation 'gravity' has a zero vector (norm {float(norm.min()):.3g}): "
+                "it must be the direction of gravity"
+            )
+        return g / norm
 
     def condition(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Observations (world frame) -> centroid (b, 3), scale (b,), frame Q (b, 3, 3) and the
         U-Net conditions ``cond`` (b, d) (invariant) and ``cond_vec`` (b, e, 3) (equivariant)."""
-        pc, agent = self._obs(obs)
+        pc, agent, gravity = self._obs(obs)
         pc = self._subsample(pc)
         b, t, n, _ = pc.shape
         # validate every frame before any network runs (shape, NaN, n < k + 1, zero spread)
@@ -196,7 +220,8 @@ class EquiBotPolicy(Policy):
         scale = enc.scale.reshape(b, f)[:, -1]
         vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)
         vec, sca = _unflat(self.normalizer.normalize(AGENT_KEY, _flat(vec, sca)), _N_AGENT_VEC)
-        cond_vec = torch.cat([enc.equivariant.reshape(b, -1, 3), vec.reshape(b, -1, 3)], dim=1)
+        vectors = [enc.equivariant.reshape(b, -1, 3), vec.reshape(b, -1, 3)]
+        cond_vec = torch.cat(vectors + ([gravity] if gravity is not None else []), dim=1)
         cond = torch.cat(
             [enc.invariant.reshape(b, -1), sca.reshape(b, -1), self.cond_readout(cond_vec)], dim=-1
         )
