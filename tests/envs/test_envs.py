@@ -127,7 +127,7 @@ def test_workspace_bounds_and_transform_helpers():
 
 
 def test_observation_maps_by_g():
-    """agent_pos, gravity and the point cloud of the moved scene are g applied to the canonical ones."""
+    """agent_pos, gravity and the point cloud of the moved scene are g applied to the canonical."""
     g = sample_transform("sim3", 11)
     a = make("pick_place", seed=1, obs_mode="pc", n_points=256)
     b = make("pick_place", seed=1, transform=g, obs_mode="pc", n_points=256)
