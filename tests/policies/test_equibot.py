@@ -87,9 +87,10 @@ def _rot_vectors_of(n_vec):
 
 
 # ------------------------------------------------------------------ encoder
-def test_encoder_centroid_scale_latents_transform():
+@pytest.mark.parametrize("pooling", ["mean", "max"])
+def test_encoder_centroid_scale_latents_transform(pooling):
     torch.manual_seed(0)
-    enc = SIM3Encoder(hidden=8, latent=4, layers=2, k=8).double()
+    enc = SIM3Encoder(hidden=8, latent=4, layers=2, k=8, pooling=pooling).double()
     pc = _batch()["obs/point_cloud"][:, -1]  # (b, n, 3)
     enc.fit_reference(pc)
 
@@ -101,6 +102,23 @@ def test_encoder_centroid_scale_latents_transform():
     assert_equivariant(
         f, (pc,), PointCloud(), (Point(), scaled, VectorFeature(), Invariant()), **SIM3
     )
+
+
+def test_se3_encoder_fixed_scale_is_se3_but_not_sim3_equivariant():
+    torch.manual_seed(0)
+    enc = SIM3Encoder(hidden=8, latent=4, layers=2, k=8, group="se3").double()
+    pc = _batch()["obs/point_cloud"][:, -1]
+    enc.fit_reference(pc)
+
+    def f(points):
+        out = enc.to(points.dtype)(points)
+        return out.centroid, out.scale, out.equivariant
+
+    outs = (Point(), Invariant(), VectorFeature())
+    assert_equivariant(f, (pc,), PointCloud(), outs, group="se3", n_elements=8)
+    torch.testing.assert_close(f(pc)[1], torch.ones(B, dtype=torch.float64))
+    with pytest.raises(AssertionError, match="not equivariant"):
+        assert_equivariant(f, (pc,), PointCloud(), outs, **{**SIM3, "n_elements": 2})
 
 
 def test_encoder_scale_is_relative_to_reference():
@@ -158,7 +176,10 @@ def test_vector_unet_so3():
     )
 
 
-@pytest.mark.parametrize("options", [{}, {"encode_all_frames": False, "encoder_points": 12}])
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"encode_all_frames": False, "encoder_points": 12, "encoder_pooling": "max"}],
+)
 def test_denoiser_sim3_float64(options):
     """Noise prediction given world observations and a noisy canonical action: the canonical
     action rotates with R only, the observations move by the whole g (scale in [0.25, 4])."""
@@ -356,3 +377,7 @@ def test_config_presets_and_invariants():
         EquiBotConfig(obs_keys=("point_cloud", "agent_pos", "wrist_rgb"))
     with pytest.raises(ValueError, match="kernel_size"):
         EquiBotConfig(kernel_size=4)
+    with pytest.raises(ValueError, match="encoder_pooling"):
+        EquiBotConfig(encoder_pooling="sum")
+    with pytest.raises(ValueError, match="group"):
+        EquiBotConfig(group="so3")

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from ..base import PolicyConfig
 from ..components import SchedulerConfig
+from .encoder import GROUPS, POOLINGS
 from .unet import default_scalar_widths
 
 __all__ = ["EquiBotConfig", "PRESETS", "equibot_preset"]
@@ -25,6 +26,9 @@ class EquiBotConfig(PolicyConfig):
         encoder_latent: vector channels of the equivariant latent (invariant latent: 3x).
         encoder_layers: [feature, global mean] blocks of the encoder (paper 4).
         knn_k: neighbours per point for the encoder's edge features (paper 8).
+        encoder_pooling: the encoder's pool over points: "mean" (paper) or "max" (VN max-pool).
+        group: "sim3" (paper; scale from each cloud's spread) or "se3" (fixed scale: rigid
+            motions only).
         encode_all_frames: encode every observed point cloud (else only the latest).
         encoder_points: encode at most this many points per cloud, taken at evenly spaced
             indices (a choice independent of the coordinates, so still exactly equivariant);
@@ -46,6 +50,8 @@ class EquiBotConfig(PolicyConfig):
     encoder_latent: int = 16
     encoder_layers: int = 2
     knn_k: int = 8
+    encoder_pooling: str = "mean"
+    group: str = "sim3"
     encode_all_frames: bool = True
     encoder_points: int = 0
     widths: tuple[int, ...] = (32, 64, 128)
@@ -74,6 +80,10 @@ class EquiBotConfig(PolicyConfig):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"EquiBotConfig.{f}={v!r} must be a positive int")
+        if self.group not in GROUPS:
+            raise ValueError(f"{self.group=} must be one of {GROUPS}")
+        if self.encoder_pooling not in POOLINGS:
+            raise ValueError(f"{self.encoder_pooling=} must be one of {POOLINGS}")
         if self.encoder_points and self.encoder_points < self.knn_k + 1:
             raise ValueError(
                 f"{self.encoder_points=} must be 0 (all) or >= knn_k + 1 = {self.knn_k + 1}"

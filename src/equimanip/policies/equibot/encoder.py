@@ -16,7 +16,10 @@ vector-neuron layers' SO(3) equivariance is needed. ``ref_size`` (a buffer, NaN 
 Per point, the k nearest neighbours (k = 8) give edge features (neighbour − point,
 point − centroid, their cross product) → VNLinear + VNLeakyReLU → mean over neighbours; then
 ``layers`` blocks of [feature, mean over points] → VNLinear → VNLeakyReLU; then VNLinear and
-mean over points → the vector latent; a VNInvariant read-out of it → the invariant latent.
+a pool over points (``pooling``: "mean", the paper's, or "max": per channel the point whose
+vector projects most on a learned direction, Deng et al. 2021's VN max-pool, which a small
+object's few points are not averaged away in) → the vector latent; a VNInvariant read-out of it
+→ the invariant latent.
 """
 
 from __future__ import annotations
@@ -27,9 +30,12 @@ import torch
 from torch import Tensor, nn
 
 from ...nn._points import gather_points, knn
-from ...nn._vector_neurons import VNInvariant, VNLeakyReLU, VNLinear
+from ...nn._vector_neurons import VNInvariant, VNLeakyReLU, VNLinear, VNMaxPool, VNMeanPool
 
-__all__ = ["EncoderOutput", "SIM3Encoder", "check_point_cloud"]
+__all__ = ["EncoderOutput", "GROUPS", "POOLINGS", "SIM3Encoder", "check_point_cloud"]
+
+POOLINGS = ("mean", "max")
+GROUPS = ("sim3", "se3")
 
 # A cloud whose mean distance to its centroid is below this fraction of the centroid's distance
 # to the origin (or below 1e-9 m) is degenerate: its scale cannot be inverted.
@@ -84,6 +90,10 @@ class SIM3Encoder(nn.Module):
         latent: vector channels of the equivariant latent (the invariant latent has 3x that).
         layers: number of [feature, global mean] blocks (paper 4).
         k: neighbours per point for the edge features (paper 8).
+        pooling: how the latent pools over points: "mean" (paper) or "max" (VN max-pool).
+        group: "sim3" (paper): the points are divided by their own spread, ``scale`` follows it;
+            "se3": divided by the fixed ``ref_size`` instead, ``scale`` = 1 (rigid motions only,
+            but a canonical frame whose metric does not change as the gripper moves).
     """
 
     def __init__(
@@ -93,18 +103,26 @@ class SIM3Encoder(nn.Module):
         latent: int = 32,
         layers: int = 4,
         k: int = 8,
+        pooling: str = "mean",
+        group: str = "sim3",
         negative_slope: float = 0.2,
     ) -> None:
         super().__init__()
+        if group not in GROUPS:
+            raise ValueError(f"SIM3Encoder: group={group!r} must be one of {GROUPS}")
+        if pooling not in POOLINGS:
+            raise ValueError(f"SIM3Encoder: pooling={pooling!r} must be one of {POOLINGS}")
         for name, v in (("hidden", hidden), ("latent", latent), ("layers", layers), ("k", k)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"SIM3Encoder: {name} must be a positive int, got {name}={v!r}")
         self.hidden, self.latent, self.layers, self.k = hidden, latent, layers, k
+        self.pooling, self.group = pooling, group
         self.edge = VNLinear(3, hidden)
         self.edge_act = VNLeakyReLU(hidden, negative_slope)
         self.blocks = nn.ModuleList(VNLinear(2 * hidden, hidden) for _ in range(layers))
         self.acts = nn.ModuleList(VNLeakyReLU(hidden, negative_slope) for _ in range(layers))
         self.out = VNLinear(hidden, latent)
+        self.pool = VNMaxPool(latent, dim=-3) if pooling == "max" else VNMeanPool(latent, dim=-3)
         self.readout = VNInvariant(latent, frame=3)
         self.register_buffer("ref_size", torch.tensor(float("nan"), dtype=torch.float64))
 
@@ -123,6 +141,13 @@ class SIM3Encoder(nn.Module):
         self.ref_size.fill_(float(spread.double().mean()))
         return float(self.ref_size)
 
+    def normalising_spread(self, spread: Tensor) -> Tensor:
+        """(b,) measured spread -> the (b,) length canonical units are in: the spread itself
+        ("sim3") or ``ref_size`` ("se3")."""
+        if self.group == "sim3":
+            return spread
+        return self.ref_size.to(spread.dtype).expand_as(spread)
+
     def forward(self, points: Tensor) -> EncoderOutput:
         """``points`` (b, n, 3) world frame -> :class:`EncoderOutput`."""
         centroid, spread = check_point_cloud(points, self.k)
@@ -132,7 +157,8 @@ class SIM3Encoder(nn.Module):
                 "is missing: call policy.fit_normalizer(dataset) (or the encoder's "
                 "fit_reference(points)) first"
             )
-        p = (points - centroid[:, None]) / spread[:, None, None]  # (b, n, 3) unit spread
+        spread = self.normalising_spread(spread)
+        p = (points - centroid[:, None]) / spread[:, None, None]  # (b, n, 3)
         idx, _ = knn(p, p, self.k + 1)  # (b, n, k+1): the point itself first
         nbr = gather_points(p, idx[..., 1:])  # (b, n, k, 3)
         rel = nbr - p[:, :, None]  # neighbour - point
@@ -142,7 +168,7 @@ class SIM3Encoder(nn.Module):
         for lin, act in zip(self.blocks, self.acts):
             glob = x.mean(dim=1, keepdim=True).expand_as(x)
             x = act(lin(torch.cat([x, glob], dim=-2)))  # (b, n, hidden, 3)
-        z = self.out(x).mean(dim=1)  # (b, latent, 3)
+        z = self.pool(self.out(x))  # (b, n, latent, 3) -> (b, latent, 3)
         return EncoderOutput(
             centroid=centroid,
             scale=spread / self.ref_size.to(spread.dtype),
@@ -153,5 +179,6 @@ class SIM3Encoder(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"hidden={self.hidden}, latent={self.latent}, layers={self.layers}, k={self.k}, "
+            f"pooling={self.pooling!r}, "
             f"ref_size={float(self.ref_size):.4g}"
         )

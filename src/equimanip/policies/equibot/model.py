@@ -79,7 +79,12 @@ class EquiBotPolicy(Policy):
         super().__init__(config)
         c = config
         self.encoder = SIM3Encoder(
-            hidden=c.encoder_hidden, latent=c.encoder_latent, layers=c.encoder_layers, k=c.knn_k
+            hidden=c.encoder_hidden,
+            latent=c.encoder_latent,
+            layers=c.encoder_layers,
+            k=c.knn_k,
+            pooling=c.encoder_pooling,
+            group=c.group,
         )
         frames = c.n_obs_steps if c.encode_all_frames else 1
         self.observes_gravity = "gravity" in c.obs_keys
@@ -143,7 +148,7 @@ class EquiBotPolicy(Policy):
             pc, agent, action = pc[sel], agent[sel], action[sel]
         self.encoder.fit_reference(pc)
         centroid, spread = check_point_cloud(pc, self.config.knn_k)
-        scale = spread / self.encoder.ref_size
+        scale = self.encoder.normalising_spread(spread) / self.encoder.ref_size
         flat = {
             AGENT_KEY: _flat(*canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)),
             ACTION_KEY: _flat(*canonicalize(action, ACTION_COMPONENTS, centroid, scale)),
@@ -184,15 +189,13 @@ class EquiBotPolicy(Policy):
             )
         _check_finite(agent, "agent_pos")
         dtype = self.encoder.edge.weight.dtype
-        return pc[..., :3].to(dtype), agent.to(dtype), self._gravity(out[2:], dtype)
+        gravity = self._unit_gravity(out[2], dtype) if self.observes_gravity else None
+        return pc[..., :3].to(dtype), agent.to(dtype), gravity
 
     @staticmethod
-    def _gravity(found: list[Tensor], dtype: torch.dtype) -> Tensor | None:
+    def _unit_gravity(g: Tensor, dtype: torch.dtype) -> Tensor:
         """The latest step's gravity (b, t, 3) as a unit direction (b, 1, 3) (a direction:
         canonicalisation leaves it unchanged)."""
-        if not found:
-            return None
-        g = found[0]
         if g.ndim != 3 or g.shape[-1] != 3:
             raise ValueError(f"observation 'gravity' must be (b, t, 3); got {tuple(g.shape)}")
         _check_finite(g, "gravity")
