@@ -11,7 +11,8 @@ The network sees the points centred on their centroid and divided by their own m
 it (unit spread), so the latents are exactly translation- and scale-invariant and only the
 vector-neuron layers' SO(3) equivariance is needed. ``ref_size`` (a buffer, NaN until
 :meth:`SIM3Encoder.fit_reference` is called on the first batch, saved with the policy) makes
-``scale`` dimensionless: 1 for a scene of the reference size.
+``scale`` dimensionless: 1 for a scene of the reference size. With ``group="se3"`` the points
+are divided by ``ref_size`` instead and ``scale`` is 1: rigid motions only.
 
 Per point, the k nearest neighbours (k = 8) give edge features (neighbour − point,
 point − centroid, their cross product) → VNLinear + VNLeakyReLU → mean over neighbours; then
@@ -179,6 +180,6 @@ class SIM3Encoder(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"hidden={self.hidden}, latent={self.latent}, layers={self.layers}, k={self.k}, "
-            f"pooling={self.pooling!r}, "
+            f"pooling={self.pooling!r}, group={self.group!r}, "
             f"ref_size={float(self.ref_size):.4g}"
         )
