@@ -89,6 +89,10 @@ def _check_task_setting(task: str, setting: str) -> None:
         raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
 
 
+# the observation keys an episode records (those the env returns), besides "action"
+RECORDED_OBS_KEYS = ("point_cloud", "agent_pos", "gravity", "wrist_rgb", "state")
+
+
 def collect_episode(env, seed: int, *, noise: float = 0.0) -> tuple[dict, dict] | None:
     """Roll out the expert once from ``env.reset(seed=seed)``.
 
@@ -99,7 +103,7 @@ def collect_episode(env, seed: int, *, noise: float = 0.0) -> tuple[dict, dict] 
     u = env.unwrapped
     obs, _ = env.reset(seed=seed)
     expert = u.expert(noise=noise, seed=seed)
-    keys = [k for k in ("point_cloud", "agent_pos", "gravity", "wrist_rgb", "state") if k in obs]
+    keys = [k for k in RECORDED_OBS_KEYS if k in obs]
     rec: dict[str, list] = {k: [] for k in (*keys, "action")}
     keyframes, names = [], []
     t = 0
@@ -142,8 +146,7 @@ def _check_append_matches(old, args: Args) -> None:
                 f"append: {field}={value!r} but {str(args.out)!r} was collected with "
                 f"{field}={attrs[field]!r}; pass --{field.replace('_', '-')} to match"
             )
-    expected = {"point_cloud", "agent_pos", "gravity", "action", "state"}
-    expected |= {"wrist_rgb"} if args.wrist_rgb else set()
+    expected = {k for k in RECORDED_OBS_KEYS if k != "wrist_rgb" or args.wrist_rgb} | {"action"}
     if set(old.keys()) != expected:
         raise ValueError(
             f"append: {str(args.out)!r} has keys {old.keys()}, new episodes would have "

@@ -149,6 +149,10 @@ class SIM3Encoder(nn.Module):
             return spread
         return self.ref_size.to(spread.dtype).expand_as(spread)
 
+    def scale_of(self, spread: Tensor) -> Tensor:
+        """(b,) measured spread -> the (b,) dimensionless scale canonicalisation divides by."""
+        return self.normalising_spread(spread) / self.ref_size.to(spread.dtype)
+
     def forward(self, points: Tensor) -> EncoderOutput:
         """``points`` (b, n, 3) world frame -> :class:`EncoderOutput`."""
         centroid, spread = check_point_cloud(points, self.k)
@@ -158,8 +162,8 @@ class SIM3Encoder(nn.Module):
                 "is missing: call policy.fit_normalizer(dataset) (or the encoder's "
                 "fit_reference(points)) first"
             )
-        spread = self.normalising_spread(spread)
-        p = (points - centroid[:, None]) / spread[:, None, None]  # (b, n, 3)
+        unit = self.normalising_spread(spread)
+        p = (points - centroid[:, None]) / unit[:, None, None]  # (b, n, 3)
         idx, _ = knn(p, p, self.k + 1)  # (b, n, k+1): the point itself first
         nbr = gather_points(p, idx[..., 1:])  # (b, n, k, 3)
         rel = nbr - p[:, :, None]  # neighbour - point
@@ -172,7 +176,7 @@ class SIM3Encoder(nn.Module):
         z = self.pool(self.out(x))  # (b, n, latent, 3) -> (b, latent, 3)
         return EncoderOutput(
             centroid=centroid,
-            scale=spread / self.ref_size.to(spread.dtype),
+            scale=self.scale_of(spread),
             equivariant=z,
             invariant=self.readout(z),
         )

@@ -148,7 +148,7 @@ class EquiBotPolicy(Policy):
             pc, agent, action = pc[sel], agent[sel], action[sel]
         self.encoder.fit_reference(pc)
         centroid, spread = check_point_cloud(pc, self.config.knn_k)
-        scale = self.encoder.normalising_spread(spread) / self.encoder.ref_size
+        scale = self.encoder.scale_of(spread)
         flat = {
             AGENT_KEY: _flat(*canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)),
             ACTION_KEY: _flat(*canonicalize(action, ACTION_COMPONENTS, centroid, scale)),
