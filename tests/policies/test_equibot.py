@@ -87,10 +87,15 @@ def _rot_vectors_of(n_vec):
 
 
 # ------------------------------------------------------------------ encoder
-@pytest.mark.parametrize("pooling", ["mean", "max"])
-def test_encoder_centroid_scale_latents_transform(pooling):
+@pytest.mark.parametrize("pooling,keypoints", [("mean", 0), ("max", 0), ("mean", 3)])
+def test_encoder_centroid_scale_latents_transform(pooling, keypoints):
     torch.manual_seed(0)
-    enc = SIM3Encoder(hidden=8, latent=4, layers=2, k=8, pooling=pooling).double()
+    enc = SIM3Encoder(
+        hidden=8, latent=4, layers=2, k=8, pooling=pooling, keypoints=keypoints
+    ).double()
+    if keypoints:  # sharpen the softmax: at init every keypoint is ~ the centroid (~ 0)
+        with torch.no_grad():
+            enc.keypoint_logits[-1].weight.mul_(30.0)
     pc = _batch()["obs/point_cloud"][:, -1]  # (b, n, 3)
     enc.fit_reference(pc)
 
@@ -119,6 +124,52 @@ def test_se3_encoder_fixed_scale_is_se3_but_not_sim3_equivariant():
     torch.testing.assert_close(f(pc)[1], torch.ones(B, dtype=torch.float64))
     with pytest.raises(AssertionError, match="not equivariant"):
         assert_equivariant(f, (pc,), PointCloud(), outs, **{**SIM3, "n_elements": 2})
+
+
+def test_encoder_context_moves_with_the_scene_and_is_checked():
+    """The gripper position (a point) and directions (gripper axes, gravity) seen by the encoder
+    move with g; the latents stay SIM(3)-equivariant, and they do depend on the context."""
+    torch.manual_seed(0)
+    enc = SIM3Encoder(hidden=8, latent=4, layers=2, k=8, keypoints=2, context=3).double()
+    with torch.no_grad():
+        enc.keypoint_logits[-1].weight.mul_(30.0)
+    data = _batch()
+    pc, agent = data["obs/point_cloud"][:, -1], data["obs/agent_pos"][:, -1]
+    enc.fit_reference(pc)
+    grip = agent[:, None, :3]  # (b, 1, 3)
+    axes = agent[:, 3:12].unflatten(-1, (3, 3)).transpose(-1, -2)[:, :2]  # (b, 2, 3) R[:, 0..1]
+
+    def f(points, positions, directions):
+        out = enc.to(points.dtype)(points, positions, directions)
+        return out.centroid, out.equivariant, out.invariant
+
+    ins = (PointCloud(), PointCloud(), Direction())
+    assert_equivariant(f, (pc, grip, axes), ins, (Point(), VectorFeature(), Invariant()), **SIM3)
+    enc.double()  # f ran it in float32 last
+    moved = enc(pc, grip + 0.3, axes).equivariant
+    assert not torch.allclose(moved, enc(pc, grip, axes).equivariant), "context is ignored"
+    with pytest.raises(ValueError, match="context=3"):
+        enc(pc)
+    with pytest.raises(ValueError, match="context=3"):
+        enc(pc, grip, axes[:, :1])
+
+
+def test_encoder_keypoints_are_weighted_means_of_the_canonical_points():
+    torch.manual_seed(0)
+    enc = SIM3Encoder(hidden=8, latent=4, layers=1, k=8, keypoints=3).double()
+    pc = _batch()["obs/point_cloud"][:, -1]  # (b, n, 3)
+    enc.fit_reference(pc)
+    c = pc.mean(dim=1, keepdim=True)
+    canon = (pc - c) / (pc - c).norm(dim=-1).mean(dim=1)[:, None, None]  # unit spread
+    kp = enc(pc).equivariant[:, enc.latent :]  # (b, 3, 3)
+    assert kp.shape == (B, 3, 3)
+    lo, hi = canon.amin(dim=1, keepdim=True), canon.amax(dim=1, keepdim=True)
+    assert bool(((kp >= lo - 1e-12) & (kp <= hi + 1e-12)).all()), "a keypoint left the cloud"
+    with torch.no_grad():  # equal logits -> every keypoint is the centroid, 0 in canonical axes
+        enc.keypoint_logits[-1].weight.zero_()
+    torch.testing.assert_close(enc(pc).equivariant[:, enc.latent :], torch.zeros_like(kp))
+    with pytest.raises(ValueError, match="keypoints"):
+        SIM3Encoder(keypoints=-1)
 
 
 def test_encoder_scale_is_relative_to_reference():
@@ -178,7 +229,13 @@ def test_vector_unet_so3():
 
 @pytest.mark.parametrize(
     "options",
-    [{}, {"encode_all_frames": False, "encoder_points": 12, "encoder_pooling": "max"}],
+    [
+        {},
+        {"encode_all_frames": False, "encoder_points": 12, "encoder_pooling": "max"},
+        {"encoder_keypoints": 3},
+        {"encoder_context": True, "encoder_keypoints": 2, "encoder_pooling": "max"},
+        {"encoder_context": True, "obs_keys": ("point_cloud", "agent_pos")},
+    ],
 )
 def test_denoiser_sim3_float64(options):
     """Noise prediction given world observations and a noisy canonical action: the canonical
@@ -203,12 +260,19 @@ def test_denoiser_sim3_float64(options):
     )
 
 
-@pytest.mark.parametrize("kind,steps", [("ddim", 8), ("ddpm", 100)])
-def test_predict_action_same_seed_is_sim3_equivariant_float32(kind, steps):
+@pytest.mark.parametrize(
+    "kind,steps,options",
+    [
+        ("ddim", 8, {}),
+        ("ddpm", 100, {}),
+        ("ddim", 8, {"encoder_context": True, "encoder_keypoints": 3}),  # the cpu preset's
+    ],
+)
+def test_predict_action_same_seed_is_sim3_equivariant_float32(kind, steps, options):
     from equimanip.policies.components import SchedulerConfig
 
     sched = SchedulerConfig(kind=kind, num_train_timesteps=100, num_inference_steps=steps)
-    pol = _fitted(_tiny(scheduler=sched)).float()
+    pol = _fitted(_tiny(scheduler=sched, **options)).float()
     data = _batch(dtype=torch.float32)
 
     def act(pc, agent, gravity):
@@ -305,8 +369,9 @@ def _obs(**over):
     return obs
 
 
-def test_bad_input_raises_before_the_network(monkeypatch):
-    pol = _fitted()
+@pytest.mark.parametrize("options", [{}, {"encoder_context": True, "encoder_keypoints": 2}])
+def test_bad_input_raises_before_the_network(monkeypatch, options):
+    pol = _fitted(_tiny(**options))
     calls = []
     monkeypatch.setattr(pol.encoder.edge, "forward", lambda x: calls.append(1) or x)
     pc = _batch()["obs/point_cloud"]
@@ -379,5 +444,11 @@ def test_config_presets_and_invariants():
         EquiBotConfig(kernel_size=4)
     with pytest.raises(ValueError, match="encoder_pooling"):
         EquiBotConfig(encoder_pooling="sum")
+    with pytest.raises(ValueError, match="encoder_keypoints"):
+        EquiBotConfig(encoder_keypoints=-2)
+    with pytest.raises(ValueError, match="encoder_context"):
+        EquiBotConfig(encoder_context=1)
+    assert cpu.encoder_context and cpu.encoder_keypoints == 8
+    assert not paper.encoder_context and paper.encoder_keypoints == 0  # the paper's encoder
     with pytest.raises(ValueError, match="group"):
         EquiBotConfig(group="so3")

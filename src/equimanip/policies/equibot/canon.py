@@ -41,6 +41,7 @@ __all__ = [
     "canonicalize",
     "decanonicalize",
     "normalizer_layout",
+    "vectors_of_kind",
 ]
 
 KINDS = ("position", "velocity", "direction", "scalar")
@@ -90,6 +91,15 @@ def normalizer_layout(table: tuple[Component, ...]) -> list[tuple[str, int]]:
     vec, sca = _split(table)
     seg = [("direction" if c.kind == "direction" else "vector", 3) for c in vec]
     return seg + [("scalar", 1) for _ in sca]
+
+
+def vectors_of_kind(x: Tensor, table: tuple[Component, ...], kind: str) -> Tensor:
+    """Raw ``x`` (..., D) -> its components of ``kind`` as vectors (..., n_kind, 3), in table
+    order (e.g. the gripper position, or the gripper's axes)."""
+    comps = [c for c in table if c.kind == kind]
+    if kind == "scalar" or not comps:
+        raise ValueError(f"vectors_of_kind: the table has no {kind!r} vectors")
+    return torch.stack([x[..., list(c.index)] for c in comps], dim=-2)
 
 
 def canonicalize(

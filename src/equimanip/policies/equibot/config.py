@@ -27,6 +27,12 @@ class EquiBotConfig(PolicyConfig):
         encoder_layers: [feature, global mean] blocks of the encoder (paper 4).
         knn_k: neighbours per point for the encoder's edge features (paper 8).
         encoder_pooling: the encoder's pool over points: "mean" (paper) or "max" (VN max-pool).
+        encoder_keypoints: attention keypoints added to the encoder's vector latent (0: none, the
+            paper; see SIM3Encoder): softmax-weighted means of the points, one per learned
+            weighting, that can single out a small object.
+        encoder_context: the point encoder also sees the latest gripper position, its two axes
+            and gravity (if observed) as vector channels of every point (not in the paper; see
+            SIM3Encoder), so it can measure the points against the robot and "down".
         group: "sim3" (paper; scale from each cloud's spread) or "se3" (fixed scale: rigid
             motions only).
         encode_all_frames: encode every observed point cloud (else only the latest).
@@ -51,6 +57,8 @@ class EquiBotConfig(PolicyConfig):
     encoder_layers: int = 2
     knn_k: int = 8
     encoder_pooling: str = "mean"
+    encoder_keypoints: int = 0
+    encoder_context: bool = False
     group: str = "sim3"
     encode_all_frames: bool = True
     encoder_points: int = 0
@@ -84,6 +92,11 @@ class EquiBotConfig(PolicyConfig):
             raise ValueError(f"{self.group=} must be one of {GROUPS}")
         if self.encoder_pooling not in POOLINGS:
             raise ValueError(f"{self.encoder_pooling=} must be one of {POOLINGS}")
+        if not isinstance(self.encoder_context, bool):
+            raise ValueError(f"{self.encoder_context=} must be a bool")
+        k = self.encoder_keypoints
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+            raise ValueError(f"EquiBotConfig.encoder_keypoints={k!r} must be an int >= 0")
         if self.encoder_points and self.encoder_points < self.knn_k + 1:
             raise ValueError(
                 f"{self.encoder_points=} must be 0 (all) or >= knn_k + 1 = {self.knn_k + 1}"
@@ -150,11 +163,15 @@ class EquiBotConfig(PolicyConfig):
 
 PRESETS: dict[str, dict] = {
     # small enough to train on 2 CPU cores: latest cloud only, at most 128 points (the encoder's
-    # per-edge layer costs 3.5x less than at 256 points)
+    # per-edge layer costs 3.5x less than at 256 points); the encoder sees the gripper and
+    # gravity and adds 8 keypoints (not in the paper: what 10 demos need to locate the block,
+    # docs/equibot.md)
     "cpu": dict(
         encoder_hidden=32,
         encoder_latent=16,
         encoder_layers=2,
+        encoder_context=True,
+        encoder_keypoints=8,
         widths=(32, 64, 128),
         encode_all_frames=False,
         encoder_points=128,

@@ -4,8 +4,8 @@
 
 * ``centroid`` (b, 3): mean of the points (world frame)           g·c = s R c + t
 * ``scale`` (b,): mean distance to the centroid / ``ref_size``     g·scale = s · scale
-* ``equivariant`` (b, c, 3): vector latent                         g·Z = R Z
-* ``invariant`` (b, 3 c): invariant latent                         g·z = z
+* ``equivariant`` (b, c + K, 3): vector latent (+ K keypoints)   g·Z = R Z
+* ``invariant`` (b, 3 (c + K)): invariant latent                   g·z = z
 
 The network sees the points centred on their centroid and divided by their own mean distance to
 it (unit spread), so the latents are exactly translation- and scale-invariant and only the
@@ -21,6 +21,23 @@ a pool over points (``pooling``: "mean", the paper's, or "max": per channel the 
 vector projects most on a learned direction, Deng et al. 2021's VN max-pool, which a small
 object's few points are not averaged away in) → the vector latent; a VNInvariant read-out of it
 → the invariant latent.
+
+``context`` m > 0 (not in the paper) lets the encoder see m vectors besides the points, given to
+:meth:`SIM3Encoder.forward` as world-frame ``positions`` (e.g. the gripper; canonicalised like
+the points) and ``directions`` (e.g. gravity, the gripper's axes; unchanged): they join every
+point's edge features and every block's input as extra vector channels. Without them the
+vector neurons have no direction but the cloud's own to measure against, so "height above the
+table" or "the point nearest the gripper" cannot be computed; with them they can, and the
+encoder stays equivariant (the context moves with the scene).
+
+``keypoints`` K > 0 adds K attention keypoints to the vector latent (not in the paper): per
+point, invariant features (inner products of [its hidden vectors minus their mean over the
+points, the point itself] with a linear mix of them; LayerNorm) → an MLP → K logits; a softmax
+over the points gives K weightings and each keypoint is the weighted mean of the (centred,
+unit-spread) point coordinates. A mean over all points blurs a small object into the large
+ones; a keypoint can put all its weight on the block, so the policy can read off where the
+block is (Levine et al.'s spatial-softmax keypoints, made equivariant: invariant weights
+times equivariant coordinates).
 """
 
 from __future__ import annotations
@@ -31,7 +48,14 @@ import torch
 from torch import Tensor, nn
 
 from ...nn._points import gather_points, knn
-from ...nn._vector_neurons import VNInvariant, VNLeakyReLU, VNLinear, VNMaxPool, VNMeanPool
+from ...nn._vector_neurons import (
+    VNInvariant,
+    VNLeakyReLU,
+    VNLinear,
+    VNMaxPool,
+    VNMeanPool,
+    vn_dot,
+)
 
 __all__ = ["EncoderOutput", "GROUPS", "POOLINGS", "SIM3Encoder", "check_point_cloud"]
 
@@ -106,6 +130,8 @@ class SIM3Encoder(nn.Module):
         k: int = 8,
         pooling: str = "mean",
         group: str = "sim3",
+        keypoints: int = 0,
+        context: int = 0,
         negative_slope: float = 0.2,
     ) -> None:
         super().__init__()
@@ -116,20 +142,38 @@ class SIM3Encoder(nn.Module):
         for name, v in (("hidden", hidden), ("latent", latent), ("layers", layers), ("k", k)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"SIM3Encoder: {name} must be a positive int, got {name}={v!r}")
+        for name, v in (("keypoints", keypoints), ("context", context)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"SIM3Encoder: {name} must be an int >= 0, got {name}={v!r}")
         self.hidden, self.latent, self.layers, self.k = hidden, latent, layers, k
+        self.keypoints, self.context = keypoints, context
         self.pooling, self.group = pooling, group
-        self.edge = VNLinear(3, hidden)
+        self.edge = VNLinear(3 + context, hidden)
         self.edge_act = VNLeakyReLU(hidden, negative_slope)
-        self.blocks = nn.ModuleList(VNLinear(2 * hidden, hidden) for _ in range(layers))
+        self.blocks = nn.ModuleList(VNLinear(2 * hidden + context, hidden) for _ in range(layers))
         self.acts = nn.ModuleList(VNLeakyReLU(hidden, negative_slope) for _ in range(layers))
         self.out = VNLinear(hidden, latent)
         self.pool = VNMaxPool(latent, dim=-3) if pooling == "max" else VNMeanPool(latent, dim=-3)
-        self.readout = VNInvariant(latent, frame=3)
+        if keypoints:
+            self.point_query = VNLinear(hidden + 1, hidden + 1)
+            # LayerNorm: the quadratic invariants are tiny at init and would give ~flat softmaxes
+            self.keypoint_logits = nn.Sequential(
+                nn.LayerNorm(hidden + 1),
+                nn.Linear(hidden + 1, hidden),
+                nn.Mish(),
+                nn.Linear(hidden, keypoints),
+            )
+        self.readout = VNInvariant(latent + keypoints, frame=3)
         self.register_buffer("ref_size", torch.tensor(float("nan"), dtype=torch.float64))
 
     @property
     def invariant_dim(self) -> int:
-        return 3 * self.latent
+        return 3 * self.vector_dim
+
+    @property
+    def vector_dim(self) -> int:
+        """Vector channels of the equivariant latent: ``latent`` + ``keypoints``."""
+        return self.latent + self.keypoints
 
     @property
     def fitted(self) -> bool:
@@ -153,9 +197,21 @@ class SIM3Encoder(nn.Module):
         """(b,) measured spread -> the (b,) dimensionless scale canonicalisation divides by."""
         return self.normalising_spread(spread) / self.ref_size.to(spread.dtype)
 
-    def forward(self, points: Tensor) -> EncoderOutput:
-        """``points`` (b, n, 3) world frame -> :class:`EncoderOutput`."""
+    def forward(
+        self, points: Tensor, positions: Tensor | None = None, directions: Tensor | None = None
+    ) -> EncoderOutput:
+        """``points`` (b, n, 3) world frame -> :class:`EncoderOutput`; with ``context`` m > 0,
+        ``positions`` (b, m_p, 3) world frame and ``directions`` (b, m_d, 3), m_p + m_d = m."""
         centroid, spread = check_point_cloud(points, self.k)
+        b = points.shape[0]
+        given = [x for x in (positions, directions) if x is not None]
+        m = sum(x.shape[1] for x in given)
+        if m != self.context or any(x.ndim != 3 or x.shape[::2] != (b, 3) for x in given):
+            shapes = [None if x is None else tuple(x.shape) for x in (positions, directions)]
+            raise ValueError(
+                f"SIM3Encoder(context={self.context}) needs positions + directions of "
+                f"(b={b}, m, 3) with {self.context} vectors in all; got shapes {shapes}"
+            )
         if not self.fitted:
             raise ValueError(
                 "normalizer statistic for key 'point_cloud' (SIM3Encoder.ref_size) "
@@ -164,16 +220,36 @@ class SIM3Encoder(nn.Module):
             )
         unit = self.normalising_spread(spread)
         p = (points - centroid[:, None]) / unit[:, None, None]  # (b, n, 3)
+        ctx = []  # the context in the same canonical units: (b, m, 3)
+        if positions is not None:
+            ctx.append((positions.to(p.dtype) - centroid[:, None]) / unit[:, None, None])
+        if directions is not None:
+            ctx.append(directions.to(p.dtype))
         idx, _ = knn(p, p, self.k + 1)  # (b, n, k+1): the point itself first
         nbr = gather_points(p, idx[..., 1:])  # (b, n, k, 3)
         rel = nbr - p[:, :, None]  # neighbour - point
         ctr = p[:, :, None].expand_as(rel)  # point - centroid
-        edge = torch.stack([rel, ctr, torch.cross(rel, ctr, dim=-1)], dim=-2)  # (b, n, k, 3, 3)
+        edge = [rel, ctr, torch.cross(rel, ctr, dim=-1)]
+        if ctx:
+            ctx_t = torch.cat(ctx, dim=1)  # (b, m, 3)
+            n = p.shape[1]
+            edge.append(ctx_t[:, None, None].expand(b, n, self.k, self.context, 3))
+        edge = torch.cat([e if e.ndim == 5 else e[..., None, :] for e in edge], dim=-2)
         x = self.edge_act(self.edge(edge)).mean(dim=2)  # (b, n, hidden, 3)
         for lin, act in zip(self.blocks, self.acts):
-            glob = x.mean(dim=1, keepdim=True).expand_as(x)
-            x = act(lin(torch.cat([x, glob], dim=-2)))  # (b, n, hidden, 3)
+            feats = [x, x.mean(dim=1, keepdim=True).expand_as(x)]
+            if ctx:
+                feats.append(ctx_t[:, None].expand(b, n, self.context, 3))
+            x = act(lin(torch.cat(feats, dim=-2)))  # (b, n, hidden, 3)
         z = self.pool(self.out(x))  # (b, n, latent, 3) -> (b, latent, 3)
+        if self.keypoints:
+            # per-point invariants <y_c, (W y)_c> of y = [x - its mean over points, the point]:
+            # smooth (a normalised frame is not, near 0), and without the part every point
+            # shares (the global means mixed in), which would flatten the softmax
+            y = torch.cat([x - x.mean(dim=1, keepdim=True), p[:, :, None]], dim=-2)
+            inv = vn_dot(y, self.point_query(y))  # (b, n, hidden + 1)
+            w = self.keypoint_logits(inv).softmax(dim=1)  # (b, n, K)
+            z = torch.cat([z, torch.einsum("bnk,bnd->bkd", w, p)], dim=1)  # (b, latent + K, 3)
         return EncoderOutput(
             centroid=centroid,
             scale=self.scale_of(spread),
@@ -184,6 +260,7 @@ class SIM3Encoder(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"hidden={self.hidden}, latent={self.latent}, layers={self.layers}, k={self.k}, "
-            f"pooling={self.pooling!r}, group={self.group!r}, "
+            f"pooling={self.pooling!r}, group={self.group!r}, keypoints={self.keypoints}, "
+            f"context={self.context}, "
             f"ref_size={float(self.ref_size):.4g}"
         )

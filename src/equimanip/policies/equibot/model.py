@@ -39,6 +39,7 @@ from .canon import (
     canonicalize,
     decanonicalize,
     normalizer_layout,
+    vectors_of_kind,
 )
 from .config import EquiBotConfig
 from .encoder import SIM3Encoder, check_point_cloud
@@ -78,6 +79,10 @@ class EquiBotPolicy(Policy):
     def __init__(self, config: EquiBotConfig) -> None:
         super().__init__(config)
         c = config
+        self.observes_gravity = "gravity" in c.obs_keys
+        n_context = (
+            _N_AGENT_VEC + int(self.observes_gravity) if c.encoder_context else 0
+        )  # gripper position, its axes, gravity
         self.encoder = SIM3Encoder(
             hidden=c.encoder_hidden,
             latent=c.encoder_latent,
@@ -85,11 +90,14 @@ class EquiBotPolicy(Policy):
             k=c.knn_k,
             pooling=c.encoder_pooling,
             group=c.group,
+            keypoints=c.encoder_keypoints,
+            context=n_context,
         )
         frames = c.n_obs_steps if c.encode_all_frames else 1
-        self.observes_gravity = "gravity" in c.obs_keys
         n_cond_vec = (
-            frames * c.encoder_latent + c.n_obs_steps * _N_AGENT_VEC + int(self.observes_gravity)
+            frames * self.encoder.vector_dim
+            + c.n_obs_steps * _N_AGENT_VEC
+            + int(self.observes_gravity)
         )
         self.cond_readout = VNInvariant(n_cond_vec, frame=3)
         e = c.step_embed_dim
@@ -218,7 +226,17 @@ class EquiBotPolicy(Policy):
         check_point_cloud(pc.reshape(b * t, n, 3), self.config.knn_k, name="point_cloud")
         frames = pc if self.config.encode_all_frames else pc[:, -1:]
         f = frames.shape[1]
-        enc = self.encoder(frames.reshape(b * f, n, 3))
+        context = {}
+        if self.encoder.context:  # each encoded frame's gripper pose (+ gravity), world frame
+            grip = agent[:, -f:].reshape(b * f, 13)
+            dirs = [vectors_of_kind(grip, AGENT_POS_COMPONENTS, "direction")]
+            if gravity is not None:
+                dirs.append(gravity.expand(b, f, 3).reshape(b * f, 1, 3))
+            context = {
+                "positions": vectors_of_kind(grip, AGENT_POS_COMPONENTS, "position"),
+                "directions": torch.cat(dirs, dim=1),
+            }
+        enc = self.encoder(frames.reshape(b * f, n, 3), **context)
         centroid = enc.centroid.reshape(b, f, 3)[:, -1]  # the latest frame canonicalises
         scale = enc.scale.reshape(b, f)[:, -1]
         vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)
