@@ -229,12 +229,11 @@ class SIM3Encoder(nn.Module):
         nbr = gather_points(p, idx[..., 1:])  # (b, n, k, 3)
         rel = nbr - p[:, :, None]  # neighbour - point
         ctr = p[:, :, None].expand_as(rel)  # point - centroid
-        edge = [rel, ctr, torch.cross(rel, ctr, dim=-1)]
-        if ctx:
+        edge = torch.stack([rel, ctr, torch.cross(rel, ctr, dim=-1)], dim=-2)  # (b, n, k, 3, 3)
+        n = p.shape[1]
+        if ctx:  # the same m context vectors on every edge: (b, n, k, 3 + m, 3)
             ctx_t = torch.cat(ctx, dim=1)  # (b, m, 3)
-            n = p.shape[1]
-            edge.append(ctx_t[:, None, None].expand(b, n, self.k, self.context, 3))
-        edge = torch.cat([e if e.ndim == 5 else e[..., None, :] for e in edge], dim=-2)
+            edge = torch.cat([edge, ctx_t[:, None, None].expand(b, n, self.k, -1, 3)], dim=-2)
         x = self.edge_act(self.edge(edge)).mean(dim=2)  # (b, n, hidden, 3)
         for lin, act in zip(self.blocks, self.acts):
             feats = [x, x.mean(dim=1, keepdim=True).expand_as(x)]

@@ -1,7 +1,8 @@
 """EquiBot (Yang et al., CoRL 2024): a SIM(3)-equivariant diffusion policy.
 
     point clouds (b, t, n, 3) ──SIM3Encoder──> centroid c, scale σ (latest frame),
-                                               vector latents Z (b, F·L, 3), invariant z
+     [+ gripper pose, gravity as context]      vector latents Z (b, F·(L+K), 3) (K keypoints),
+                                               invariant z
     agent_pos (b, t, 13) ──canonicalise (c, σ)──> vectors (b, t, 3, 3), finger (b, t)
     gravity (b, t, 3) (optional obs key) ──> unit "down" direction of the latest step (b, 1, 3)
     cond_vec = [Z, agent vectors, gravity] (rotate with the scene)
