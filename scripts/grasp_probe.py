@@ -17,23 +17,15 @@ import numpy as np
 import torch
 
 from equimanip.envs import make
-from equimanip.eval import load_for_eval
-from equimanip.policies import ChunkedController
+from equimanip.eval import controller_for, env_kwargs_for, load_for_eval
 
 
 def probe(run: str, seeds: range, setting: str = "canonical") -> dict[str, float]:
     policy, info = load_for_eval(run)
     block, grasp = [], []
     for seed in seeds:
-        env = make(
-            "pick_place",
-            setting,
-            seed=seed,
-            obs_mode="pc",
-            n_points=int(info.get("n_points") or 1024),
-            table_points=bool(info.get("table_points", True)),
-        )
-        ctrl = ChunkedController(policy, generator=torch.Generator().manual_seed(seed))
+        env = make("pick_place", setting, seed=seed, **env_kwargs_for(policy, info))
+        ctrl = controller_for(policy, seed)
         obs, _ = env.reset(seed=seed)
         ctrl.reset()
         centre, _ = env.body_pose("target")

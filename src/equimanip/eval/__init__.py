@@ -10,13 +10,22 @@ Example::
 Evaluation seeds start at ``EVAL_SEED_OFFSET`` (10 000); demonstrations use seeds from 0.
 """
 
-from ._evaluate import EVAL_SEED_OFFSET, evaluate, load_for_eval, rollout
+from ._evaluate import (
+    EVAL_SEED_OFFSET,
+    controller_for,
+    env_kwargs_for,
+    evaluate,
+    load_for_eval,
+    rollout,
+)
 from ._report import markdown_table, plot_success, write_report
 from ._stats import Z95, wilson_interval
 
 __all__ = [
     "EVAL_SEED_OFFSET",
     "Z95",
+    "controller_for",
+    "env_kwargs_for",
     "evaluate",
     "load_for_eval",
     "markdown_table",

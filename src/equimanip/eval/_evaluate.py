@@ -54,7 +54,18 @@ def _obs_mode(policy: nn.Module) -> str:
     return "full" if pc and rgb else "pc" if pc else "rgb" if rgb else "state"
 
 
-def _controller(policy: nn.Module, seed: int):
+def env_kwargs_for(policy: nn.Module, info: dict, n_points: int | None = None) -> dict[str, Any]:
+    """``make(task, setting, **kwargs)`` keywords that observe what ``policy`` was trained on:
+    its obs mode, and the run's ``n_points`` / ``table_points`` (``info`` from load_for_eval)."""
+    return {
+        "obs_mode": _obs_mode(policy),
+        "n_points": int(n_points or info.get("n_points") or 1024),
+        "table_points": bool(info.get("table_points", True)),  # as in training
+    }
+
+
+def controller_for(policy: nn.Module, seed: int):
+    """The rollout controller of ``policy``, its sampling noise seeded by ``seed``."""
     if hasattr(policy, "make_controller"):  # families with their own rollout logic
         return policy.make_controller(seed=seed)
     device = next(iter(policy.buffers()), torch.empty(0)).device
@@ -88,7 +99,7 @@ def rollout(
     which worker ran it. ``gif``: write the episode's frames there.
     """
     t0 = time.perf_counter()
-    ctrl = _controller(policy, seed)
+    ctrl = controller_for(policy, seed)
     obs, _ = env.reset(seed=seed)
     ctrl.reset()
     frames = [f] if gif is not None and (f := _frame(env, obs)) is not None else []
@@ -212,11 +223,7 @@ def evaluate(
         bad = [s for s in settings if s not in SETTINGS]
         if bad:
             raise ValueError(f"evaluate: settings {bad} are not in {SETTINGS}")
-    env_kwargs: dict[str, Any] = {}
-    if make_env is None:
-        env_kwargs["obs_mode"] = _obs_mode(policy)
-        env_kwargs["n_points"] = int(n_points or info.get("n_points") or 1024)
-        env_kwargs["table_points"] = bool(info.get("table_points", True))  # as in training
+    env_kwargs = env_kwargs_for(policy, info, n_points) if make_env is None else {}
     out = Path(out_dir) if out_dir is not None else None
     jobs = []
     for s in settings:
