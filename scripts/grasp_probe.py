@@ -60,9 +60,6 @@ def probe(run: str, seeds: range, setting: str = "canonical") -> dict[str, float
     return out
 
 
-HANDLE = np.array([0.131, 0.0, 0.09])  # handle centre in the drawer body frame (tasks.py)
-
-
 def drawer_failures(run: str, count: int, setting: str = "canonical") -> list[dict]:
     """Roll out the first ``count`` failed seeds of the run's open_drawer evaluation again."""
     results = Path(run) / "eval" / "open_drawer" / "results.json"
@@ -85,7 +82,7 @@ def drawer_failures(run: str, count: int, setting: str = "canonical") -> list[di
             if close is None and action[9] > 0:
                 pos, rot = env.body_pose("drawer")  # canonical frame, as is grip below
                 grip = env.transform.inv_point(np.asarray(obs["agent_pos"][:3], np.float64))
-                close = (grip - pos) @ rot - HANDLE
+                close = (grip - pos) @ rot - np.asarray(env.task.HANDLE)
         rows.append({"seed": seed, "close_offset_m": close, "opened_m": opened})
         env.close()
     return rows

@@ -405,6 +405,7 @@ class OpenDrawer(Task):
 
     name = "open_drawer"
     max_steps = 100
+    HANDLE = (0.131, 0.0, 0.09)  # the handle's centre in the drawer frame (the grasp point)
 
     def build(self, scene, rng):
         xy, yaw = _facing(rng, rng.uniform(0.22, 0.3), spread=0.5)
@@ -430,7 +431,7 @@ class OpenDrawer(Task):
                 Geom(
                     "box",
                     (0.006, 0.045, 0.015),
-                    pos=(0.131, 0, 0.09),
+                    pos=self.HANDLE,
                     rgba=(0.2, 0.2, 0.2, 1),
                     mass=0.02,
                     name="handle",
@@ -472,7 +473,7 @@ class OpenDrawer(Task):
     def plan(self, env):
         _, Rc = env.body_pose("cabinet")
         n = Rc[:, 0]
-        h = _local(env, "drawer", (0.131, 0, 0.09))
+        h = _local(env, "drawer", self.HANDLE)
         R = _horizontal(n, fingers_vertical=True)
         pre = h + 0.1 * n
         pulled = h + 0.14 * n
