@@ -57,6 +57,7 @@ def test_layout_keys_shapes_dtypes(store2: Path) -> None:
     attrs = json.loads((store2 / "meta" / "attrs.json").read_text())
     assert attrs["task"] == TASK and attrs["setting"] == "canonical"
     assert attrs["seeds"] == [0, 1] and attrs["n_points"] == 64
+    assert attrs["noise"] == 0.0 and attrs["perturb"] == 0.0
     assert len(attrs["keyframe_names"]) == 2 and "grasp" in attrs["keyframe_names"][0]
     assert np.asarray(attrs["scene_transforms"]).shape == (2, 4, 4)
     assert "equimanip_version" in attrs
@@ -100,7 +101,7 @@ def test_append_keeps_old_episodes_and_skips_their_seeds(store2: Path, tmp_path:
     assert after.keyframes(2).size >= 4
 
 
-def _fake_episode(env, seed, *, noise=0.0):
+def _fake_episode(env, seed, *, noise=0.0, perturb=0.0):
     """A stand-in for the expert rollout: 3 steps, fails on odd seeds."""
     if seed % 2:
         return None
@@ -165,7 +166,7 @@ def test_interrupted_append_leaves_store_intact(tmp_path: Path, monkeypatch, whe
 
     if where == "collecting":
 
-        def crash_episode(env, seed, *, noise=0.0):
+        def crash_episode(env, seed, *, noise=0.0, perturb=0.0):
             if seed >= 6:
                 raise Crash("simulated crash during an episode")
             return _fake_episode(env, seed)
@@ -205,6 +206,8 @@ def test_bad_inputs(tmp_path: Path, store2: Path) -> None:
         _args(tmp_path / "x.zarr", episodes=0)
     with pytest.raises(ValueError, match="noise"):
         _args(tmp_path / "x.zarr", noise=-1.0)
+    with pytest.raises(ValueError, match="perturb"):
+        _args(tmp_path / "x.zarr", perturb=-0.01)
     with pytest.raises(ValueError, match="exists; pass append"):
         main(_args(store2))
     assert not (tmp_path / "x.zarr").exists()

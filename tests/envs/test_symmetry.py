@@ -67,3 +67,32 @@ def test_symmetry_ten_elements(task, setting):
     r = symmetry_report(task, 10, setting)
     assert r["passed"], (r["max_objects"], r["max_gripper"], r["per_g"])
     assert np.isfinite(r["relative"])
+
+
+@pytest.mark.parametrize("task", ["open_drawer", "pick_place"])
+def test_perturbed_expert_keeps_its_actions_and_its_symmetry(task):
+    """DART demonstrations: the executed action is displaced during the approach, the recorded
+    one is the clean expert's; the displaced trajectory still maps by g."""
+    clean = expert_rollout(task, "canonical", seed=1)
+    ref = expert_rollout(task, "canonical", seed=1, perturb=0.03)
+    assert ref.success, task
+    n = min(len(clean.actions), len(ref.actions))
+    np.testing.assert_array_equal(ref.actions[:n], clean.actions[:n])
+    approach = ref.keyframes[0][0]  # the step reaching the first named waypoint
+    off = np.linalg.norm(ref.gripper[1 : approach + 1] - clean.gripper[1 : approach + 1], axis=1)
+    assert off.max() > 0.01, off  # the gripper really left the clean path
+    late = ref.keyframes[2][0]  # from the grasp on, the executed action is the recorded one
+    np.testing.assert_allclose(ref.gripper[late + 1], clean.gripper[late + 1], atol=2e-3)
+    g = sample_transform("sim3", 3)
+    moved = expert_rollout(task, "sim3", seed=1, transform=g, perturb=0.03)
+    dev = trajectory_deviation(ref, moved)
+    assert dev["gripper"] < 1e-5 * SCENE_SIZE and dev["objects"] < 1e-5 * SCENE_SIZE, dev
+
+
+def test_perturb_must_be_non_negative():
+    from equimanip.envs import make
+
+    with pytest.raises(ValueError, match="perturb"):
+        make("pick_place", obs_mode="state").expert(perturb=-0.01)
+    with pytest.raises(ValueError, match="perturb"):
+        make("pick_place", obs_mode="state").expert(perturb=float("nan"))

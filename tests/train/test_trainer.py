@@ -157,6 +157,37 @@ def test_minutes_budget_stops(tmp_path):
     assert 1.0 <= res.elapsed_s < 5.0
 
 
+def test_minutes_schedule_follows_a_speed_change(tmp_path):
+    """The cosine of a minutes-only run ends at the budget even when the machine slows down
+    after calibration (one early speed sample would put lr 0 at a third of the budget)."""
+    import time
+
+    class SlowingPolicy(FakePolicy):
+        calls = 0
+
+        def compute_loss(self, batch):
+            SlowingPolicy.calls += 1
+            time.sleep(0.002 if SlowingPolicy.calls <= 20 else 0.01)  # 5x slower after 20
+            return super().compute_loss(batch)
+
+    torch.manual_seed(0)
+    res = train(
+        SlowingPolicy(FakeConfig()),
+        FakeDataset(n=16),
+        _cfg(steps=None, minutes=0.04, calibration_steps=5, warmup=2, ckpt_every=0),
+        tmp_path / "r",
+        export=False,
+    )
+    lrs = [(r["step"], r["lr"]) for r in read_log(tmp_path / "r" / "log.jsonl") if "lr" in r]
+    assert res.steps > 60, res.steps
+    zero = [s for s, lr in lrs if lr == 0.0]
+    # lr reaches 0 only in the last 10% of the steps, and is near 0 at the end
+    assert not zero or zero[0] > 0.9 * res.steps, (zero[:3], res.steps)
+    assert lrs[-1][1] < 0.1 * 1e-2, lrs[-5:]
+    mid = [lr for s, lr in lrs if abs(s - res.steps // 2) <= 2]
+    assert 0.2e-2 < max(mid) < 0.8e-2, mid  # half-way through the budget, half the cosine
+
+
 @pytest.mark.parametrize(
     "kw, field",
     [

@@ -48,6 +48,9 @@ class Args:
     seed: int = 0  # first episode seed (then seed+1, ...)
     append: bool = False  # add to an existing store (seeds already in it are skipped)
     noise: float = 0.0  # expert waypoint noise (canonical metres)
+    # DART: std (canonical metres) of a smooth offset on the executed action during the expert's
+    # free-space approach; the stored action stays the expert's (it steers back to its path)
+    perturb: float = 0.0
     max_attempts_factor: float = 2.0  # give up after ceil(episodes * factor) attempts
     n_points: int = 1024  # point-cloud size
     table_points: bool = True  # False: crop the cloud above the table (objects + gripper only)
@@ -60,6 +63,8 @@ class Args:
             raise ValueError(f"episodes must be >= 1, got {self.episodes=}")
         if self.noise < 0:
             raise ValueError(f"noise must be >= 0, got {self.noise=}")
+        if not self.perturb >= 0:
+            raise ValueError(f"perturb must be >= 0, got {self.perturb=}")
         if self.max_attempts_factor < 1.0:
             raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor=}")
         if self.n_points < 1:
@@ -93,8 +98,11 @@ def _check_task_setting(task: str, setting: str) -> None:
 RECORDED_OBS_KEYS = ("point_cloud", "agent_pos", "gravity", "wrist_rgb", "state")
 
 
-def collect_episode(env, seed: int, *, noise: float = 0.0) -> tuple[dict, dict] | None:
-    """Roll out the expert once from ``env.reset(seed=seed)``.
+def collect_episode(
+    env, seed: int, *, noise: float = 0.0, perturb: float = 0.0
+) -> tuple[dict, dict] | None:
+    """Roll out the expert once from ``env.reset(seed=seed)`` (``noise``, ``perturb``: see
+    WaypointExpert; the stored action is the expert's, the executed one may be perturbed).
 
     Returns ``(arrays, info)`` for a successful episode — arrays ``{key: (T, ...)}`` with step t
     holding the observation before action t; info with ``instruction``, ``keyframes`` (local
@@ -102,7 +110,7 @@ def collect_episode(env, seed: int, *, noise: float = 0.0) -> tuple[dict, dict] 
     """
     u = env.unwrapped
     obs, _ = env.reset(seed=seed)
-    expert = u.expert(noise=noise, seed=seed)
+    expert = u.expert(noise=noise, perturb=perturb, seed=seed)
     keys = [k for k in RECORDED_OBS_KEYS if k in obs]
     rec: dict[str, list] = {k: [] for k in (*keys, "action")}
     keyframes, names = [], []
@@ -115,7 +123,7 @@ def collect_episode(env, seed: int, *, noise: float = 0.0) -> tuple[dict, dict] 
         if expert.keyframe:
             keyframes.append(t)
             names.append(str(expert.keyframe_name))
-        obs, _, terminated, truncated, _ = env.step(action)
+        obs, _, terminated, truncated, _ = env.step(expert.executed_action)
         t += 1
         if terminated or truncated or expert.done:
             break
@@ -209,7 +217,7 @@ def main(args: Args) -> int:
                 seed += 1
                 continue
             attempts += 1
-            res = collect_episode(env, seed, noise=args.noise)
+            res = collect_episode(env, seed, noise=args.noise, perturb=args.perturb)
             if res is not None:
                 episodes.append(res[0])
                 infos.append(res[1])
@@ -244,6 +252,7 @@ def main(args: Args) -> int:
         "n_points": args.n_points,
         "table_points": args.table_points,
         "noise": args.noise,
+        "perturb": args.perturb,
         "control_hz": 10,
         "step_convention": "step t holds the observation before action t",
         "keyframe_convention": "global step t whose action a_t reaches an expert waypoint",

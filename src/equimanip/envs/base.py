@@ -292,14 +292,14 @@ class EquiManipEnv(gym.Env):
         """Task success (latched: once reached in an episode, stays True)."""
         return bool(self._success or self.task.success(self))
 
-    def expert(self, noise: float = 0.0, seed: int | None = None):
-        """Scripted expert for the current episode (plan from the current object poses)."""
+    def expert(self, noise: float = 0.0, seed: int | None = None, perturb: float = 0.0):
+        """Scripted expert for the current episode (plan from the current object poses);
+        ``noise`` / ``perturb``: see WaypointExpert."""
         from .expert import WaypointExpert
 
         wps = self.task.plan(self)
-        return WaypointExpert(
-            self, wps, noise=noise, seed=self.seed_value if seed is None else seed
-        )
+        seed = self.seed_value if seed is None else seed
+        return WaypointExpert(self, wps, noise=noise, perturb=perturb, seed=seed)
 
     # ------------------------------------------------------------------ observations
     def agent_pos(self) -> np.ndarray:

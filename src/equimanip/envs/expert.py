@@ -6,6 +6,11 @@ moves its commanded target toward the next waypoint by at most `step` metres and
 radians per control step (canonical units), holds for `hold` steps on arrival, and emits the
 action g·(target). Its decisions never depend on measured quantities after planning, so the
 expert trajectory in the scene moved by g is g·(canonical trajectory) to solver precision.
+
+Perturbed demonstrations (DART, Laskey et al. 2017): with ``perturb`` > 0 the expert's executed
+action (`executed_action`) is its target displaced by a smooth random offset during the
+free-space approach, while the recorded action stays the expert's own target; a demonstration
+then shows, from states off the clean path, the action that returns to it.
 """
 
 from __future__ import annotations
@@ -59,12 +64,30 @@ class WaypointExpert:
     """Follows canonical waypoints; `act()` returns the world-frame action (10,).
 
     Attributes: `keyframe` (True on the step whose action reaches a named waypoint),
-    `keyframe_name`, `done` (all waypoints reached and held).
+    `keyframe_name`, `done` (all waypoints reached and held), `executed_action` (the action to
+    send this step: `act()`'s, displaced during the approach when ``perturb`` > 0).
+
+    noise: std of a fixed offset on each unnamed waypoint (canonical metres): another path.
+    perturb: std of the executed action's approach offset (canonical metres): see the module.
     """
 
-    def __init__(self, env, waypoints: list[Waypoint], *, noise: float = 0.0, seed: int = 0):
+    # the perturbation's correlation per control step (an Ornstein-Uhlenbeck offset that
+    # decorrelates over ~5 steps: slow enough for the gripper to follow it)
+    PERTURB_RHO = math.exp(-1.0 / 5.0)
+
+    def __init__(
+        self,
+        env,
+        waypoints: list[Waypoint],
+        *,
+        noise: float = 0.0,
+        perturb: float = 0.0,
+        seed: int = 0,
+    ):
         if noise < 0:
             raise ValueError(f"noise must be >= 0, got {noise}")
+        if not perturb >= 0:
+            raise ValueError(f"perturb must be >= 0, got {perturb}")
         self.env = env
         self.rng = np.random.default_rng(seed)
         self.waypoints = []
@@ -80,6 +103,12 @@ class WaypointExpert:
                     w.rot_step,
                 )
             self.waypoints.append(w)
+        # the free-space approach: every segment up to the first named waypoint (perturbed)
+        named = [i for i, w in enumerate(self.waypoints) if w.name is not None]
+        self.approach_end = named[0] if named else len(self.waypoints) - 1
+        self.perturb = float(perturb)
+        self.offset = self.rng.normal(0.0, self.perturb, 3) if self.perturb else np.zeros(3)
+        self.executed_action: np.ndarray | None = None
         pos, rot = env.canonical_gripper_target()
         self.pos, self.rot, self.grip = pos.copy(), rot.copy(), -1.0
         self.i, self.held, self.j, self.k = 0, 0, 0, 0
@@ -98,6 +127,7 @@ class WaypointExpert:
     def act(self, obs=None) -> np.ndarray:
         """World-frame action (10,) = target position, [R[:, 0], R[:, 1]], finger command."""
         self.keyframe, self.keyframe_name = False, None
+        segment = self.i
         if self.i < len(self.waypoints):
             w = self.waypoints[self.i]
             if self.j == 0 and self.held == 0:
@@ -120,4 +150,14 @@ class WaypointExpert:
                     self.held += 1
         else:
             self.done = True
-        return self.env.canonical_to_world_action(self.pos, self.rot, self.grip)
+        action = self.env.canonical_to_world_action(self.pos, self.rot, self.grip)
+        self.executed_action = action
+        if self.perturb and segment <= self.approach_end:
+            rho = self.PERTURB_RHO
+            self.offset = rho * self.offset + math.sqrt(1 - rho * rho) * self.rng.normal(
+                0.0, self.perturb, 3
+            )
+            self.executed_action = self.env.canonical_to_world_action(
+                self.pos + self.offset, self.rot, self.grip
+            )
+        return action

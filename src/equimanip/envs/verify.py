@@ -48,11 +48,13 @@ def expert_rollout(
     transform: Sim3 | None = None,
     max_steps: int | None = None,
     noise: float = 0.0,
+    perturb: float = 0.0,
 ) -> Rollout:
-    """Run the scripted expert for one episode (state observations only)."""
+    """Run the scripted expert for one episode (state observations only); ``actions`` are the
+    expert's (recorded) actions, the executed ones are perturbed when ``perturb`` > 0."""
     env = make(task, setting, seed=seed, transform=transform, obs_mode="state")
     env.reset(seed=seed)
-    ex = env.expert(noise=noise)
+    ex = env.expert(noise=noise, perturb=perturb)
     horizon = env.max_steps if max_steps is None else max_steps
     objs = [env.data.xpos[env._obj_ids].copy()]
     grip = [env.data.xpos[env._grip_id].copy()]
@@ -61,7 +63,7 @@ def expert_rollout(
         a = ex.act()
         if ex.done:
             break
-        env.step(a)
+        env.step(ex.executed_action)
         acts.append(a)
         if ex.keyframe:
             kfs.append((t, ex.keyframe_name))

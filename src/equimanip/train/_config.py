@@ -14,8 +14,10 @@ class TrainConfig:
 
     Length: ``steps`` (optimizer steps) and/or ``minutes`` (wall clock). With both, training
     stops at whichever comes first and the learning-rate schedule spans ``steps``. With
-    ``minutes`` only, the schedule spans the number of steps the first ``calibration_steps``
-    predict for the budget (stored in the checkpoint, so a resume keeps it).
+    ``minutes`` only, the schedule spans the number of steps the measured speed predicts for the
+    budget: steps/s since the first ``calibration_steps`` (start-up), re-estimated every
+    ``calibration_steps`` (a shared machine's speed drifts); the length is stored in the
+    checkpoint, and a resume goes on re-estimating it.
 
     ``batch_size`` is the global batch: under ``torchrun`` each of the ``w`` processes draws
     ``batch_size // w`` samples (it must divide).

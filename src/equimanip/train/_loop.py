@@ -280,13 +280,15 @@ def _train(
         else None
     )
 
-    step, batches, prior_elapsed, calibrated = 0, 0, 0.0, cfg.steps is not None
+    step, batches, prior_elapsed = 0, 0, 0.0
+    # a minutes-only run measures its speed and keeps re-estimating the schedule's length
+    timed_schedule = cfg.steps is None
     if ckpt is not None:
         st = ckpt["state"]
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(st["scheduler"])
         # the schedule follows this run's config (same as the saved one for an exact resume;
-        # a longer ``steps`` extends the run); a minutes-only run keeps its calibrated length
+        # a longer ``steps`` extends the run); a minutes-only run starts from its saved length
         schedule.warmup = cfg.warmup
         if cfg.steps is not None:
             schedule.total = cfg.steps
@@ -296,7 +298,6 @@ def _train(
             ema.model.load_state_dict(ckpt["ema"])
             ema.load_state(st["ema"])
         step, batches, prior_elapsed = int(st["step"]), int(st["batches"]), float(st["elapsed_s"])
-        calibrated = calibrated or schedule.total is not None
         saved_world = int(st.get("world_size", 1))
         if saved_world == info.world_size:
             rng = ckpt["rng"]
@@ -432,16 +433,18 @@ def _train(
             pbar.update(1)
             last_loss = float(loss.detach())
 
-            if not calibrated:
-                # steps/s over calibration_steps steps after the first calibration_steps (which
-                # pay start-up costs) sets the schedule's length for a minutes-only run
-                if calib_start is None and step >= cfg.calibration_steps:
-                    calib_start = (step, time.monotonic())
-                elif calib_start is not None and step - calib_start[0] >= cfg.calibration_steps:
+            if timed_schedule:
+                # steps/s since the first calibration_steps (which pay start-up costs) sets the
+                # schedule's length for the time left, re-estimated every calibration_steps: a
+                # shared machine's speed drifts, and a length fixed from one early sample ends
+                # the cosine too early (lr 0 for the rest of the budget) or too late
+                if calib_start is None:
+                    if step >= cfg.calibration_steps:
+                        calib_start = (step, time.monotonic())
+                elif (step - calib_start[0]) % cfg.calibration_steps == 0:
                     rate = (step - calib_start[0]) / max(1e-9, time.monotonic() - calib_start[1])
                     total = max(step + 1, int(step + rate * max(0.0, budget_s - elapsed())))
                     schedule.total = int(_broadcast_float(float(total), info))
-                    calibrated = True
                     pbar.total = schedule.total
                     pbar.refresh()
 
