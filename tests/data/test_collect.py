@@ -57,7 +57,7 @@ def test_layout_keys_shapes_dtypes(store2: Path) -> None:
     attrs = json.loads((store2 / "meta" / "attrs.json").read_text())
     assert attrs["task"] == TASK and attrs["setting"] == "canonical"
     assert attrs["seeds"] == [0, 1] and attrs["n_points"] == 64
-    assert attrs["noise"] == 0.0 and attrs["perturb"] == 0.0
+    assert attrs["noise"] == 0.0 and attrs["perturb"] == 0.0 and attrs["gripper_points"] is True
     assert len(attrs["keyframe_names"]) == 2 and "grasp" in attrs["keyframe_names"][0]
     assert np.asarray(attrs["scene_transforms"]).shape == (2, 4, 4)
     assert "equimanip_version" in attrs
@@ -133,6 +133,8 @@ def test_append_with_another_layout_is_refused_before_collecting(
     monkeypatch.setattr(collect_mod, "collect_episode", lambda *a, **k: calls.append(1))
     with pytest.raises(ValueError, match="n_points=32"):
         main(_args(out, episodes=1, append=True, wrist_rgb=True, n_points=32))
+    with pytest.raises(ValueError, match="gripper_points=False"):
+        main(_args(out, episodes=1, append=True, wrist_rgb=True, gripper_points=False))
     with pytest.raises(ValueError, match="keys"):
         main(_args(out, episodes=1, append=True, wrist_rgb=False))
     assert calls == []

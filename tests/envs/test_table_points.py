@@ -26,3 +26,34 @@ def test_cloud_above_table_is_equivariant():
     np.testing.assert_allclose(pc1, moved, atol=2e-5 * s, rtol=0)
     for env in (env0, env1, with_table):
         env.close()
+
+
+def _on_gripper(env, pc: np.ndarray) -> np.ndarray:
+    """Mask of cloud points (n, 3) on a gripper geom: re-cast and match by geom id."""
+    pts, _, geom = env._sensors.candidates(env.data)
+    d = np.linalg.norm(pc[:, None, :3] - pts[None], axis=-1)
+    return np.isin(geom[d.argmin(1)], env.gripper_geoms()) & (d.min(1) < 1e-6)
+
+
+def test_cloud_without_gripper_points_is_equivariant():
+    """`gripper_points=False` drops the gripper's own hits (a segmented-out robot) and still
+    maps by g; the default keeps them (the gripper starts in view above the table)."""
+    g = Sim3.random(
+        translation_range=1.0, scale_range=(0.5, 2.0), generator=torch.Generator().manual_seed(5)
+    )
+    kw = dict(seed=4, n_points=256, table_points=False)
+    with_gripper = make("open_drawer", **kw)
+    env0 = make("open_drawer", gripper_points=False, **kw)
+    env1 = make("open_drawer", gripper_points=False, transform=g, **kw)
+    full = with_gripper.reset(seed=4)[0]["point_cloud"]
+    pc0 = env0.reset(seed=4)[0]["point_cloud"]
+    pc1 = env1.reset(seed=4)[0]["point_cloud"]
+    assert len(with_gripper.gripper_geoms()) >= 3  # palm and two fingers
+    assert _on_gripper(with_gripper, full).sum() > 0
+    env0._sensors._excluded = np.zeros(0, np.int64)  # recast with the gripper visible
+    assert _on_gripper(env0, pc0).sum() == 0
+    assert len(np.unique(pc0.round(6), axis=0)) == 256
+    moved = g.apply_points(torch.from_numpy(pc0).double()).numpy()
+    np.testing.assert_allclose(pc1, moved, atol=2e-5 * float(g.scale), rtol=0)
+    for env in (with_gripper, env0, env1):
+        env.close()

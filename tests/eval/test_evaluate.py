@@ -109,3 +109,17 @@ def test_evaluate_bad_input(kw, msg):
 def test_evaluate_rejects_unknown_path(tmp_path):
     with pytest.raises(ValueError, match="neither a run directory"):
         evaluate(tmp_path, "line", make_env=LineEnv, progress=False)
+
+
+def test_env_kwargs_follow_the_training_store():
+    """The evaluator observes what the run was trained on: cloud size, table and gripper points
+    as recorded in data.json (defaults for a run without them)."""
+    from equimanip.eval._evaluate import env_kwargs_for
+
+    pol = ScriptedPolicy()
+    info = {"n_points": 256, "table_points": False, "gripper_points": False}
+    kw = env_kwargs_for(pol, info)
+    assert (kw["n_points"], kw["table_points"], kw["gripper_points"]) == (256, False, False)
+    kw = env_kwargs_for(pol, {})
+    assert (kw["n_points"], kw["table_points"], kw["gripper_points"]) == (1024, True, True)
+    assert env_kwargs_for(pol, info, n_points=512)["n_points"] == 512

@@ -200,6 +200,7 @@ def main(args: Args) -> int:
                     "setting": attrs.get("setting"),
                     "n_points": n_points,
                     "table_points": attrs.get("table_points", True),
+                    "gripper_points": attrs.get("gripper_points", True),
                 },
                 indent=1,
             )

@@ -54,6 +54,7 @@ class Args:
     max_attempts_factor: float = 2.0  # give up after ceil(episodes * factor) attempts
     n_points: int = 1024  # point-cloud size
     table_points: bool = True  # False: crop the cloud above the table (objects + gripper only)
+    gripper_points: bool = True  # False: drop the gripper's own points from the cloud
     wrist_rgb: bool = True  # also store the 84x84 wrist image (needs GL: MUJOCO_GL=egl)
     progress: bool = True  # show a progress bar
 
@@ -148,7 +149,11 @@ def _check_append_matches(old, args: Args) -> None:
     """Refuse (before collecting anything) to append episodes whose layout would differ from
     the store's: cloud size, table points, wrist images, or keys from an older collector."""
     attrs = old.attrs
-    for field, value in (("n_points", args.n_points), ("table_points", args.table_points)):
+    for field, value in (
+        ("n_points", args.n_points),
+        ("table_points", args.table_points),
+        ("gripper_points", args.gripper_points),
+    ):
         if field in attrs and attrs[field] != value:
             raise ValueError(
                 f"append: {field}={value!r} but {str(args.out)!r} was collected with "
@@ -196,6 +201,7 @@ def main(args: Args) -> int:
         obs_mode=obs_mode,
         n_points=args.n_points,
         table_points=args.table_points,
+        gripper_points=args.gripper_points,
     )
     max_attempts = int(math.ceil(args.episodes * args.max_attempts_factor))
     episodes, infos, seeds = [], [], []
@@ -251,6 +257,7 @@ def main(args: Args) -> int:
         + [i["keyframe_names"] for i in infos],
         "n_points": args.n_points,
         "table_points": args.table_points,
+        "gripper_points": args.gripper_points,
         "noise": args.noise,
         "perturb": args.perturb,
         "control_hz": 10,

@@ -122,6 +122,7 @@ class EquiManipEnv(gym.Env):
         n_points: int = 1024,
         max_steps: int | None = None,
         table_points: bool = True,
+        gripper_points: bool = True,
     ):
         if setting not in SETTINGS:
             raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
@@ -134,6 +135,7 @@ class EquiManipEnv(gym.Env):
         self.obs_mode = obs_mode
         self.n_points = n_points
         self.table_points = bool(table_points)
+        self.gripper_points = bool(gripper_points)
         self._fixed = check_transform(transform) if transform is not None else None
         self._next_seed = int(seed)
         self.max_steps = int(max_steps or task.max_steps)
@@ -357,18 +359,26 @@ class EquiManipEnv(gym.Env):
             obs["wrist_rgb"] = self.wrist_rgb()
         return obs
 
+    def gripper_geoms(self) -> tuple[int, ...]:
+        """Geom ids of the gripper and its fingers (the bodies under the gripper's root)."""
+        root = self.model.body_rootid[self._grip_id]
+        body_of = self.model.geom_bodyid
+        return tuple(int(i) for i in np.flatnonzero(self.model.body_rootid[body_of] == root))
+
     def point_cloud(self) -> np.ndarray:
-        """(n_points, 3) float32 world-frame cloud fused from the fixed depth cameras."""
+        """(n_points, 3) float32 world-frame cloud fused from the fixed depth cameras (without
+        the gripper's points when ``gripper_points`` is False: segmented out, as a robot is)."""
         from .sensors import PointCloudConfig, PointCloudSensor
 
         if self._sensors is None:
             lo, hi = self.workspace_bounds
+            excluded = () if self.gripper_points else self.gripper_geoms()
             self._sensors = PointCloudSensor(
                 self.model,
                 CAMERA_NAMES,
                 np.stack([lo, hi]),
                 transform=self._g_sim3,
-                config=PointCloudConfig(num_points=self.n_points),
+                config=PointCloudConfig(num_points=self.n_points, exclude_geoms=excluded),
             )
         return self._sensors(self.data)
 

@@ -367,7 +367,9 @@ class PointCloudConfig:
     than max_candidates pixel rays land in the workspace, some of those pixels (evenly spaced)
     cast refine² - 1 more rays on a sub-pixel grid until ~max_candidates candidates exist
     (1: off; see PointCloudSensor.candidates). So a workspace that fills a small part of the
-    views still gets max_candidates points for ~max_candidates extra rays.
+    views still gets max_candidates points for ~max_candidates extra rays. exclude_geoms: geom
+    ids whose hits are dropped after the cast (a segmented-out robot: unlike ``geomgroup`` it
+    still hides what lies behind it, as in a real depth image).
     """
 
     width: int = 40
@@ -378,6 +380,7 @@ class PointCloudConfig:
     rgb: bool = False
     geomgroup: tuple[int, ...] | None = None
     bodyexclude: int = -1
+    exclude_geoms: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
@@ -442,6 +445,7 @@ class PointCloudSensor:
         if cfg.refine > 1:
             self.cameras.set_subpixels(cfg.refine)
         self._geom_rgb = self._geom_colours(model)
+        self._excluded = np.asarray(cfg.exclude_geoms, dtype=np.int64)
 
     @staticmethod
     def _geom_colours(model: mujoco.MjModel) -> np.ndarray:
@@ -468,6 +472,14 @@ class PointCloudSensor:
         # whatever the rounding of the transformed copy of the scene
         return np.all((can >= lo - _CROP_TOL) & (can <= hi + _CROP_TOL), axis=-1), can
 
+    def _kept(self, pts: np.ndarray, geom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mask (m,) of hits (m, 3) on geoms (m,) that are in the crop and not excluded, and
+        g^-1 . pts."""
+        keep, can = self._in_crop(pts)
+        if self._excluded.size:
+            keep &= ~np.isin(geom, self._excluded)
+        return keep, can
+
     def candidates(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Hits inside the workspace: world (m, 3), canonical (m, 3), geom ids (m,).
 
@@ -485,7 +497,7 @@ class PointCloudSensor:
             dist, geom, vec = cams.rays(data, origin, rot, cams.dirs_cam[k])
             hit = np.flatnonzero(geom >= 0)
             pts = origin + dist[hit, None] * vec[hit]
-            keep, can = self._in_crop(pts)
+            keep, can = self._kept(pts, geom[hit])
             out_w.append(pts[keep])
             out_c.append(can[keep])
             out_g.append(geom[hit[keep]])
@@ -507,7 +519,7 @@ class PointCloudSensor:
                 dist, geom, vec = cams.rays(data, origin, rot, dirs)
                 hit = np.flatnonzero(geom >= 0)
                 pts = origin + dist[hit, None] * vec[hit]
-                keep, can = self._in_crop(pts)
+                keep, can = self._kept(pts, geom[hit])
                 out_w.append(pts[keep])
                 out_c.append(can[keep])
                 out_g.append(geom[hit[keep]])
