@@ -123,3 +123,24 @@ def test_env_kwargs_follow_the_training_store():
     kw = env_kwargs_for(pol, {})
     assert (kw["n_points"], kw["table_points"], kw["gripper_points"]) == (1024, True, True)
     assert env_kwargs_for(pol, info, n_points=512)["n_points"] == 512
+
+
+def test_policy_object_is_evaluated_on_its_stores_clouds(monkeypatch):
+    """The trainer's in-run evaluation passes a policy object and the run's data.json: the
+    default env factory gets that cloud layout (not the 1024-point, table-and-gripper default)."""
+    import equimanip.envs
+
+    seen = []
+
+    def recording_make(task, setting="canonical", seed=0, **kw):
+        seen.append(kw)
+        return LineEnv(task, setting, seed)
+
+    monkeypatch.setattr(equimanip.envs, "make", recording_make)
+    monkeypatch.setattr(equimanip.envs, "TASKS", {"line": None})
+    info = {"task": "line", "n_points": 64, "table_points": False, "gripper_points": False}
+    res = evaluate(ScriptedPolicy(), episodes=2, run_info=info, progress=False)
+    assert res["task"] == "line" and res["settings"]["canonical"]["successes"] == 1
+    assert seen and all(
+        (k["n_points"], k["table_points"], k["gripper_points"]) == (64, False, False) for k in seen
+    ), seen

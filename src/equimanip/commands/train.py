@@ -116,7 +116,7 @@ def build_policy_config(
     return config_from_dict(cls, doc)
 
 
-def _make_eval_fn(args: Args, task: str, n_points: int | None):
+def _make_eval_fn(args: Args, task: str, data_info: dict):
     # The trainer is below the evaluator in the layer order: it only receives this callable.
     from equimanip.eval import evaluate
 
@@ -127,7 +127,7 @@ def _make_eval_fn(args: Args, task: str, n_points: int | None):
             settings=args.eval_settings,
             episodes=args.eval_episodes,
             workers=args.eval_workers,
-            n_points=n_points,
+            run_info=data_info,  # observe the clouds of the store (size, table, gripper)
             progress=False,
             out_dir=args.out / "evals" / f"step_{step:08d}",
         )
@@ -156,7 +156,16 @@ def main(args: Args) -> int:
     policy.fit_normalizer(dataset)  # on resume, the checkpoint's statistics replace these
 
     attrs = dict(getattr(store, "attrs", {}) or {})
-    n_points = attrs.get("n_points")
+    data_info = {
+        "data": str(args.data),
+        "episodes": store.n_episodes,
+        "samples": len(dataset),
+        "task": attrs.get("task"),
+        "setting": attrs.get("setting"),
+        "n_points": attrs.get("n_points"),
+        "table_points": attrs.get("table_points", True),
+        "gripper_points": attrs.get("gripper_points", True),
+    }
     task = args.eval_task or attrs.get("task")
     eval_fn = None
     if args.eval_every > 0:
@@ -164,7 +173,7 @@ def main(args: Args) -> int:
             raise ValueError(
                 f"eval_every={args.eval_every} needs eval_task (the store's task is {task!r})"
             )
-        eval_fn = _make_eval_fn(args, task, n_points)
+        eval_fn = _make_eval_fn(args, task, data_info)
     cfg = TrainConfig(
         steps=args.steps,
         minutes=args.minutes,
@@ -190,21 +199,7 @@ def main(args: Args) -> int:
     main_rank = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes
     args.out.mkdir(parents=True, exist_ok=True)
     if main_rank:
-        (args.out / "data.json").write_text(
-            json.dumps(
-                {
-                    "data": str(args.data),
-                    "episodes": store.n_episodes,
-                    "samples": len(dataset),
-                    "task": attrs.get("task"),
-                    "setting": attrs.get("setting"),
-                    "n_points": n_points,
-                    "table_points": attrs.get("table_points", True),
-                    "gripper_points": attrs.get("gripper_points", True),
-                },
-                indent=1,
-            )
-        )
+        (args.out / "data.json").write_text(json.dumps(data_info, indent=1))
     n_params = sum(p.numel() for p in policy.parameters())
     if main_rank:
         print(

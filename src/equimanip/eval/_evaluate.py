@@ -186,6 +186,7 @@ def evaluate(
     gifs: int = 0,
     max_steps: int | None = None,
     n_points: int | None = None,
+    run_info: dict | None = None,
     make_env: EnvFactory | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -198,6 +199,8 @@ def evaluate(
     seen in every setting, under that setting's transform). workers > 1: a spawn pool of that
     many processes with one torch thread each. out_dir: write ``results.json``, ``results.md``,
     ``success_rate.png`` (and ``gifs/`` with the first ``gifs`` episodes of each setting).
+    run_info: a run's ``data.json`` contents (``task``, ``n_points``, ``table_points``,
+    ``gripper_points``) for a policy object, which carries none (the trainer's evaluation).
     make_env(task, setting=, seed=, **kw): environment factory (default ``equimanip.envs.make``;
     must be picklable when workers > 1).
 
@@ -205,6 +208,7 @@ def evaluate(
     "success_rate", "ci_low", "ci_high", "mean_steps", "results": [per episode]}}, ...}``.
     """
     policy, info = load_for_eval(policy_or_run)
+    info = {**(run_info or {}), **info}
     task = task or info.get("task")
     if not task:
         raise ValueError("evaluate: task is required (the run does not name one)")
