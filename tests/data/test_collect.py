@@ -135,10 +135,23 @@ def test_append_with_another_layout_is_refused_before_collecting(
         main(_args(out, episodes=1, append=True, wrist_rgb=True, n_points=32))
     with pytest.raises(ValueError, match="gripper_points=False"):
         main(_args(out, episodes=1, append=True, wrist_rgb=True, gripper_points=False))
+    with pytest.raises(ValueError, match="point_rgb=True"):
+        main(_args(out, episodes=1, append=True, wrist_rgb=True, point_rgb=True))
     with pytest.raises(ValueError, match="keys"):
         main(_args(out, episodes=1, append=True, wrist_rgb=False))
     assert calls == []
     assert ReplayStore.open(out).n_episodes == 2
+
+
+def test_point_colours_are_stored_with_their_cloud(tmp_path: Path) -> None:
+    """`--point-rgb` stores data/point_rgb (T, N, 3) beside an unchanged point_cloud."""
+    out = tmp_path / "rgb.zarr"
+    assert main(_args(out, episodes=1, point_rgb=True)) == 0
+    store = ReplayStore.open(out)
+    assert "point_rgb" in store.keys() and store.attrs["point_rgb"] is True
+    rgb = np.asarray(store["point_rgb"][...])
+    assert rgb.shape == store["point_cloud"].shape and rgb.dtype == np.float32
+    assert 0.0 <= rgb.min() and rgb.max() <= 1.0 and len(np.unique(rgb.round(3), axis=0)) > 1
 
 
 def test_failed_episodes_are_never_written(tmp_path: Path, monkeypatch) -> None:

@@ -57,3 +57,32 @@ def test_cloud_without_gripper_points_is_equivariant():
     np.testing.assert_allclose(pc1, moved, atol=2e-5 * float(g.scale), rtol=0)
     for env in (with_gripper, env0, env1):
         env.close()
+
+
+def test_point_colours_are_the_hit_geoms_and_invariant():
+    """`point_rgb=True` adds each point's colour (the geom it lies on); the cloud itself is the
+    one without colours, and under g the colours stay the same while the points move by g."""
+    g = Sim3.random(
+        translation_range=1.0, scale_range=(0.5, 2.0), generator=torch.Generator().manual_seed(7)
+    )
+    kw = dict(seed=6, n_points=256, table_points=False)
+    plain = make("open_drawer", **kw)
+    env0 = make("open_drawer", point_rgb=True, **kw)
+    env1 = make("open_drawer", point_rgb=True, transform=g, **kw)
+    obs_plain, obs0, obs1 = (e.reset(seed=6)[0] for e in (plain, env0, env1))
+    assert "point_rgb" not in obs_plain
+    assert env0.observation_space["point_rgb"].shape == (256, 3)
+    np.testing.assert_array_equal(obs0["point_cloud"], obs_plain["point_cloud"])
+    rgb = obs0["point_rgb"]
+    assert rgb.shape == (256, 3) and rgb.dtype == np.float32
+    pts, _, geom = env0._sensors.candidates(env0.data)
+    d = np.linalg.norm(obs0["point_cloud"][:, None] - pts[None], axis=-1)
+    hit = geom[d.argmin(1)]
+    np.testing.assert_allclose(rgb, env0.model.geom_rgba[hit, :3], atol=1e-6)
+    handle = env0.model.geom("handle").id
+    assert (hit == handle).sum() > 0  # the dark handle is in view, in its own colour
+    np.testing.assert_array_equal(obs1["point_rgb"], rgb)
+    moved = g.apply_points(torch.from_numpy(obs0["point_cloud"]).double()).numpy()
+    np.testing.assert_allclose(obs1["point_cloud"], moved, atol=2e-5 * float(g.scale), rtol=0)
+    for env in (plain, env0, env1):
+        env.close()

@@ -123,6 +123,9 @@ def test_env_kwargs_follow_the_training_store():
     kw = env_kwargs_for(pol, {})
     assert (kw["n_points"], kw["table_points"], kw["gripper_points"]) == (1024, True, True)
     assert env_kwargs_for(pol, info, n_points=512)["n_points"] == 512
+    assert kw["point_rgb"] is False  # the scripted policy observes no colours
+    pol.config.obs_keys = ("point_cloud", "point_rgb", "agent_pos")
+    assert env_kwargs_for(pol, info)["point_rgb"] is True
 
 
 def test_policy_object_is_evaluated_on_its_stores_clouds(monkeypatch):

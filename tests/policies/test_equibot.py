@@ -154,6 +154,37 @@ def test_encoder_context_moves_with_the_scene_and_is_checked():
         enc(pc, grip, axes[:, :1])
 
 
+def test_encoder_point_features_are_invariant_inputs_and_checked():
+    """Per-point colours (invariant scalars) gate the points' features and feed the keypoints'
+    logits: the latents stay SIM(3)-equivariant, and they do depend on the colours."""
+    torch.manual_seed(0)
+    enc = SIM3Encoder(hidden=8, latent=4, layers=2, k=8, keypoints=2, point_features=3).double()
+    with torch.no_grad():  # the gate starts as the identity: give it something to do
+        enc.feature_gate.weight.normal_(0.0, 2.0)
+        enc.keypoint_logits[-1].weight.mul_(30.0)
+    pc = _batch()["obs/point_cloud"][:, -1]
+    rgb = torch.rand(B, N, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    enc.fit_reference(pc)
+
+    def f(points, colours):
+        out = enc.to(points.dtype)(points, features=colours)
+        return out.centroid, out.equivariant, out.invariant
+
+    outs = (Point(), VectorFeature(), Invariant())
+    assert_equivariant(f, (pc, rgb), (PointCloud(), Invariant()), outs, **SIM3)
+    enc.double()
+    recoloured = enc(pc, features=rgb.flip(1)).equivariant
+    assert not torch.allclose(recoloured, enc(pc, features=rgb).equivariant), "colours ignored"
+    with pytest.raises(ValueError, match="point_features=3"):
+        enc(pc)
+    with pytest.raises(ValueError, match="point_features=3"):
+        enc(pc, features=rgb[:, :, :2])
+    bad = rgb.clone()
+    bad[0, 3, 1] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        enc(pc, features=bad)
+
+
 def test_encoder_keypoints_are_weighted_means_of_the_canonical_points():
     torch.manual_seed(0)
     enc = SIM3Encoder(hidden=8, latent=4, layers=1, k=8, keypoints=3).double()
@@ -292,6 +323,39 @@ def test_predict_action_same_seed_is_sim3_equivariant_float32(kind, steps, optio
     )
 
 
+RGB_KEYS = ("point_cloud", "agent_pos", "gravity", "point_rgb")
+
+
+def _rgb_of(pc):
+    """Colours (b, t, n, 3) in [0, 1] for a (b, t, n, 3) cloud: fixed per point, like a scene's."""
+    return torch.rand(pc.shape, generator=torch.Generator().manual_seed(5), dtype=pc.dtype)
+
+
+def test_predict_action_with_point_colours_is_sim3_equivariant_float32():
+    """The cpu preset's options plus per-point colours: colours are invariant inputs, the
+    sampled chunk still maps g·obs -> g·action with the same noise seed."""
+    pol = _fitted(_tiny(obs_keys=RGB_KEYS, encoder_context=True, encoder_keypoints=3))
+    with torch.no_grad():
+        pol.encoder.feature_gate.weight.normal_(0.0, 2.0)
+    pol = pol.float()
+    data = _batch(dtype=torch.float32)
+    rgb = _rgb_of(data["obs/point_cloud"])
+
+    def act(pc, agent, gravity, colours):
+        gen = torch.Generator().manual_seed(7)
+        obs = {"obs/point_cloud": pc, "obs/agent_pos": agent, "obs/gravity": gravity}
+        return pol.predict_action({**obs, "obs/point_rgb": colours}, gen)
+
+    args = (data["obs/point_cloud"], data["obs/agent_pos"], data["obs/gravity"], rgb)
+    ins = (PointCloud(), AgentPos(), Direction(), Invariant())
+    assert_equivariant(
+        act, args, ins, Action(), dtypes=(torch.float32,), tol=1e-5, **{**SIM3, "n_elements": 4}
+    )
+    gen = torch.Generator().manual_seed(7)
+    other = pol.predict_action({**_obs(), "obs/point_rgb": rgb.flip(2)}, gen)
+    assert not torch.allclose(other, act(*args)), "the colours are ignored"
+
+
 def test_noise_in_world_axes_breaks_the_same_seed_check(monkeypatch):
     """Without the gripper frame Q the same seed gives unrotated noise: the check must fail."""
     pol = _fitted().float()
@@ -398,6 +462,24 @@ def test_bad_input_raises_before_the_network(monkeypatch, options):
         pol.predict_action(_obs(**{"obs/gravity": down[..., :2]}))
     with pytest.raises(ValueError, match="gravity"):
         pol.predict_action({k: v for k, v in _obs().items() if k != "obs/gravity"})
+    assert calls == []
+
+
+def test_bad_point_colours_raise_before_the_network(monkeypatch):
+    pol = _fitted(_tiny(obs_keys=RGB_KEYS))
+    calls = []
+    monkeypatch.setattr(pol.encoder.edge, "forward", lambda x: calls.append(1) or x)
+    rgb = _rgb_of(_batch()["obs/point_cloud"])
+    with pytest.raises(ValueError, match="point_rgb.*--point-rgb"):
+        pol.predict_action(_obs())
+    with pytest.raises(ValueError, match="point_rgb.*must be"):
+        pol.predict_action(_obs(**{"obs/point_rgb": rgb[:, :, :5]}))
+    nan = rgb.clone()
+    nan[1, 0, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN in batch key 'point_rgb'"):
+        pol.predict_action(_obs(**{"obs/point_rgb": nan}))
+    with pytest.raises(ValueError, match="point_rgb"):
+        EquiBotConfig(obs_keys=("point_cloud", "agent_pos", "colour"))
     assert calls == []
 
 

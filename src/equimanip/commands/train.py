@@ -165,6 +165,7 @@ def main(args: Args) -> int:
         "n_points": attrs.get("n_points"),
         "table_points": attrs.get("table_points", True),
         "gripper_points": attrs.get("gripper_points", True),
+        "point_rgb": attrs.get("point_rgb", False),
     }
     task = args.eval_task or attrs.get("task")
     eval_fn = None

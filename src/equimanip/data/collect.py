@@ -7,7 +7,8 @@ detector fired; failed episodes are never written. Attempts stop after ``episode
 
 Store written (see equimanip.data.store; zarr_format=2; world frame, metres):
 
-    data/point_cloud (T, N, 3[+3]) float32   fused depth-camera cloud (FPS, N = n_points)
+    data/point_cloud (T, N, 3) float32       fused depth-camera cloud (FPS, N = n_points)
+    data/point_rgb   (T, N, 3) float32       each point's colour in [0, 1]; only with point_rgb
     data/agent_pos   (T, 13) float32         TCP position + rotation row-major + opening
     data/action      (T, 10) float32         target position + [R[:,0], R[:,1]] + finger cmd
     data/wrist_rgb   (T, 84, 84, 3) uint8    only with wrist_rgb=True
@@ -55,6 +56,7 @@ class Args:
     n_points: int = 1024  # point-cloud size
     table_points: bool = True  # False: crop the cloud above the table (objects + gripper only)
     gripper_points: bool = True  # False: drop the gripper's own points from the cloud
+    point_rgb: bool = False  # also store each cloud point's colour (data/point_rgb)
     wrist_rgb: bool = True  # also store the 84x84 wrist image (needs GL: MUJOCO_GL=egl)
     progress: bool = True  # show a progress bar
 
@@ -96,7 +98,7 @@ def _check_task_setting(task: str, setting: str) -> None:
 
 
 # the observation keys an episode records (those the env returns), besides "action"
-RECORDED_OBS_KEYS = ("point_cloud", "agent_pos", "gravity", "wrist_rgb", "state")
+RECORDED_OBS_KEYS = ("point_cloud", "point_rgb", "agent_pos", "gravity", "wrist_rgb", "state")
 
 
 def collect_episode(
@@ -131,7 +133,7 @@ def collect_episode(
     if not u.is_success():
         return None
     arrays = {k: np.stack(v) for k, v in rec.items()}
-    for k in ("point_cloud", "agent_pos", "gravity", "action", "state"):
+    for k in ("point_cloud", "point_rgb", "agent_pos", "gravity", "action", "state"):
         if k in arrays:
             arrays[k] = arrays[k].astype(np.float32)
     if "wrist_rgb" in arrays:
@@ -153,18 +155,20 @@ def _check_append_matches(old, args: Args) -> None:
         ("n_points", args.n_points),
         ("table_points", args.table_points),
         ("gripper_points", args.gripper_points),
+        ("point_rgb", args.point_rgb),
     ):
         if field in attrs and attrs[field] != value:
             raise ValueError(
                 f"append: {field}={value!r} but {str(args.out)!r} was collected with "
                 f"{field}={attrs[field]!r}; pass --{field.replace('_', '-')} to match"
             )
-    expected = {k for k in RECORDED_OBS_KEYS if k != "wrist_rgb" or args.wrist_rgb} | {"action"}
+    optional = {"wrist_rgb": args.wrist_rgb, "point_rgb": args.point_rgb}
+    expected = {k for k in RECORDED_OBS_KEYS if optional.get(k, True)} | {"action"}
     if set(old.keys()) != expected:
         raise ValueError(
             f"append: {str(args.out)!r} has keys {old.keys()}, new episodes would have "
-            f"{sorted(expected)} (another --wrist-rgb, or a store from an older collector): "
-            "collect into a new store"
+            f"{sorted(expected)} (another --wrist-rgb / --point-rgb, or a store from an older "
+            "collector): collect into a new store"
         )
 
 
@@ -202,6 +206,7 @@ def main(args: Args) -> int:
         n_points=args.n_points,
         table_points=args.table_points,
         gripper_points=args.gripper_points,
+        point_rgb=args.point_rgb,
     )
     max_attempts = int(math.ceil(args.episodes * args.max_attempts_factor))
     episodes, infos, seeds = [], [], []
@@ -258,6 +263,7 @@ def main(args: Args) -> int:
         "n_points": args.n_points,
         "table_points": args.table_points,
         "gripper_points": args.gripper_points,
+        "point_rgb": args.point_rgb,
         "noise": args.noise,
         "perturb": args.perturb,
         "control_hz": 10,

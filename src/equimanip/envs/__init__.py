@@ -35,7 +35,8 @@ def make(
     [0.5, 2]); transform: an explicit Sim3 element that replaces the drawn one for every reset.
     kw: obs_mode ("state" | "pc" | "rgb" | "full"), n_points, max_steps, table_points (False:
     crop the cloud above the table top, leaving objects, fixtures and gripper), gripper_points
-    (False: drop the gripper's own points from the cloud).
+    (False: drop the gripper's own points from the cloud), point_rgb (True: also observe
+    ``point_rgb``, each cloud point's colour in [0, 1]).
     The environment is ready after construction; `reset(seed=k)` rebuilds it for seed k.
     """
     if task not in TASKS:

@@ -13,6 +13,7 @@ Observations (gymnasium Dict, keys chosen by `obs_mode`):
   state (7·k,) float64: per object (env.object_names) world position (3) + quaternion wxyz (4)
   instruction: str
   point_cloud (n_points, 3) float32, world frame (sensors.py, D2)   [obs_mode "pc"]
+  point_rgb (n_points, 3) float32 in [0, 1], each point's colour    [point_rgb=True, with a cloud]
   wrist_rgb (84, 84, 3) uint8 (sensors.py, D2)                        [obs_mode "rgb"]
 obs_mode: "state" (agent_pos, state, instruction; fastest), "pc" (+ point_cloud, default),
 "rgb" (+ wrist_rgb), "full" (+ both).
@@ -123,6 +124,7 @@ class EquiManipEnv(gym.Env):
         max_steps: int | None = None,
         table_points: bool = True,
         gripper_points: bool = True,
+        point_rgb: bool = False,
     ):
         if setting not in SETTINGS:
             raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
@@ -136,6 +138,7 @@ class EquiManipEnv(gym.Env):
         self.n_points = n_points
         self.table_points = bool(table_points)
         self.gripper_points = bool(gripper_points)
+        self.point_rgb = bool(point_rgb)
         self._fixed = check_transform(transform) if transform is not None else None
         self._next_seed = int(seed)
         self.max_steps = int(max_steps or task.max_steps)
@@ -341,6 +344,8 @@ class EquiManipEnv(gym.Env):
         keys = OBS_MODES[self.obs_mode]
         if "point_cloud" in keys:
             sp["point_cloud"] = gym.spaces.Box(-np.inf, np.inf, (self.n_points, 3), np.float32)
+            if self.point_rgb:
+                sp["point_rgb"] = gym.spaces.Box(0.0, 1.0, (self.n_points, 3), np.float32)
         if "wrist_rgb" in keys:
             sp["wrist_rgb"] = gym.spaces.Box(0, 255, (84, 84, 3), np.uint8)
         return gym.spaces.Dict(sp)
@@ -354,7 +359,10 @@ class EquiManipEnv(gym.Env):
         }
         keys = OBS_MODES[self.obs_mode]
         if "point_cloud" in keys:
-            obs["point_cloud"] = self.point_cloud()
+            cloud = self._cast_cloud()  # one cast gives both: the colours index the same points
+            obs["point_cloud"] = np.ascontiguousarray(cloud[:, :3])
+            if self.point_rgb:
+                obs["point_rgb"] = np.ascontiguousarray(cloud[:, 3:])
         if "wrist_rgb" in keys:
             obs["wrist_rgb"] = self.wrist_rgb()
         return obs
@@ -368,6 +376,11 @@ class EquiManipEnv(gym.Env):
     def point_cloud(self) -> np.ndarray:
         """(n_points, 3) float32 world-frame cloud fused from the fixed depth cameras (without
         the gripper's points when ``gripper_points`` is False: segmented out, as a robot is)."""
+        return np.ascontiguousarray(self._cast_cloud()[:, :3])
+
+    def _cast_cloud(self) -> np.ndarray:
+        """(n_points, 3) xyz, or (n_points, 6) xyz + rgb in [0, 1] (the hit geom's colour) when
+        ``point_rgb``: colour is invariant, so it is the same in every setting."""
         from .sensors import PointCloudConfig, PointCloudSensor
 
         if self._sensors is None:
@@ -378,7 +391,9 @@ class EquiManipEnv(gym.Env):
                 CAMERA_NAMES,
                 np.stack([lo, hi]),
                 transform=self._g_sim3,
-                config=PointCloudConfig(num_points=self.n_points, exclude_geoms=excluded),
+                config=PointCloudConfig(
+                    num_points=self.n_points, exclude_geoms=excluded, rgb=self.point_rgb
+                ),
             )
         return self._sensors(self.data)
 

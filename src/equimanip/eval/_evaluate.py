@@ -56,13 +56,14 @@ def _obs_mode(policy: nn.Module) -> str:
 
 def env_kwargs_for(policy: nn.Module, info: dict, n_points: int | None = None) -> dict[str, Any]:
     """``make(task, setting, **kwargs)`` keywords that observe what ``policy`` was trained on:
-    its obs mode, and the run's ``n_points`` / ``table_points`` / ``gripper_points`` (``info``
-    from load_for_eval)."""
+    its obs mode (``point_rgb`` when it observes the points' colours), and the run's
+    ``n_points`` / ``table_points`` / ``gripper_points`` (``info`` from load_for_eval)."""
     return {
         "obs_mode": _obs_mode(policy),
         "n_points": int(n_points or info.get("n_points") or 1024),
         "table_points": bool(info.get("table_points", True)),  # as in training
         "gripper_points": bool(info.get("gripper_points", True)),
+        "point_rgb": "point_rgb" in set(getattr(policy.config, "obs_keys", ())),
     }
 
 

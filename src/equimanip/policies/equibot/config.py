@@ -21,7 +21,9 @@ class EquiBotConfig(PolicyConfig):
 
     Attributes:
         obs_keys: "point_cloud" and "agent_pos", and "gravity" (the unit direction of gravity,
-            a vector input that rotates with the scene) unless left out.
+            a vector input that rotates with the scene) unless left out; "point_rgb" (each
+            point's colour, invariant scalars; not in the paper) gates the encoder's point
+            features and its keypoints' logits (see SIM3Encoder's point_features).
         encoder_hidden: vector channels of the point encoder (paper 128).
         encoder_latent: vector channels of the equivariant latent (invariant latent: 3x).
         encoder_layers: [feature, global mean] blocks of the encoder (paper 4).
@@ -103,11 +105,11 @@ class EquiBotConfig(PolicyConfig):
             )
         if "point_cloud" not in self.obs_keys or "agent_pos" not in self.obs_keys:
             raise ValueError(f"{self.obs_keys=} must contain 'point_cloud' and 'agent_pos'")
-        extra = set(self.obs_keys) - {"point_cloud", "agent_pos", "gravity"}
+        extra = set(self.obs_keys) - {"point_cloud", "agent_pos", "gravity", "point_rgb"}
         if extra:
             raise ValueError(
-                f"{self.obs_keys=}: equibot observes only 'point_cloud', 'agent_pos' and "
-                f"'gravity'; not {sorted(extra)}"
+                f"{self.obs_keys=}: equibot observes only 'point_cloud', 'agent_pos', "
+                f"'gravity' and 'point_rgb'; not {sorted(extra)}"
             )
         if self.action_dim != 10:
             raise ValueError(f"{self.action_dim=} must be 10 (position + 6-D rotation + finger)")

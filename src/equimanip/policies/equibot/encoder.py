@@ -38,6 +38,13 @@ unit-spread) point coordinates. A mean over all points blurs a small object into
 ones; a keypoint can put all its weight on the block, so the policy can read off where the
 block is (Levine et al.'s spatial-softmax keypoints, made equivariant: invariant weights
 times equivariant coordinates).
+
+``point_features`` f > 0 (not in the paper) gives every point f invariant scalars besides its
+position (e.g. its colour, which a rigid or similarity motion of the scene leaves unchanged),
+``features`` (b, n, f) in :meth:`SIM3Encoder.forward`. They enter where an invariant may: a
+per-channel gate 2·sigmoid(W f) on each point's edge-layer vectors (1 at initialisation), and
+the keypoints' logits (beside the quadratic invariants), so a keypoint can pick out "the dark
+handle" by colour rather than by shape alone.
 """
 
 from __future__ import annotations
@@ -132,6 +139,7 @@ class SIM3Encoder(nn.Module):
         group: str = "sim3",
         keypoints: int = 0,
         context: int = 0,
+        point_features: int = 0,
         negative_slope: float = 0.2,
     ) -> None:
         super().__init__()
@@ -142,14 +150,22 @@ class SIM3Encoder(nn.Module):
         for name, v in (("hidden", hidden), ("latent", latent), ("layers", layers), ("k", k)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"SIM3Encoder: {name} must be a positive int, got {name}={v!r}")
-        for name, v in (("keypoints", keypoints), ("context", context)):
+        for name, v in (
+            ("keypoints", keypoints),
+            ("context", context),
+            ("point_features", point_features),
+        ):
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"SIM3Encoder: {name} must be an int >= 0, got {name}={v!r}")
         self.hidden, self.latent, self.layers, self.k = hidden, latent, layers, k
-        self.keypoints, self.context = keypoints, context
+        self.keypoints, self.context, self.point_features = keypoints, context, point_features
         self.pooling, self.group = pooling, group
         self.edge = VNLinear(3 + context, hidden)
         self.edge_act = VNLeakyReLU(hidden, negative_slope)
+        if point_features:  # 2·sigmoid(0) = 1: the gate starts as the identity
+            self.feature_gate = nn.Linear(point_features, hidden)
+            nn.init.zeros_(self.feature_gate.weight)
+            nn.init.zeros_(self.feature_gate.bias)
         self.blocks = nn.ModuleList(VNLinear(2 * hidden + context, hidden) for _ in range(layers))
         self.acts = nn.ModuleList(VNLeakyReLU(hidden, negative_slope) for _ in range(layers))
         self.out = VNLinear(hidden, latent)
@@ -158,8 +174,8 @@ class SIM3Encoder(nn.Module):
             self.point_query = VNLinear(hidden + 1, hidden + 1)
             # LayerNorm: the quadratic invariants are tiny at init and would give ~flat softmaxes
             self.keypoint_logits = nn.Sequential(
-                nn.LayerNorm(hidden + 1),
-                nn.Linear(hidden + 1, hidden),
+                nn.LayerNorm(hidden + 1 + point_features),
+                nn.Linear(hidden + 1 + point_features, hidden),
                 nn.Mish(),
                 nn.Linear(hidden, keypoints),
             )
@@ -198,12 +214,18 @@ class SIM3Encoder(nn.Module):
         return self.normalising_spread(spread) / self.ref_size.to(spread.dtype)
 
     def forward(
-        self, points: Tensor, positions: Tensor | None = None, directions: Tensor | None = None
+        self,
+        points: Tensor,
+        positions: Tensor | None = None,
+        directions: Tensor | None = None,
+        features: Tensor | None = None,
     ) -> EncoderOutput:
         """``points`` (b, n, 3) world frame -> :class:`EncoderOutput`; with ``context`` m > 0,
-        ``positions`` (b, m_p, 3) world frame and ``directions`` (b, m_d, 3), m_p + m_d = m."""
+        ``positions`` (b, m_p, 3) world frame and ``directions`` (b, m_d, 3), m_p + m_d = m;
+        with ``point_features`` f > 0, ``features`` (b, n, f) invariant scalars per point."""
         centroid, spread = check_point_cloud(points, self.k)
-        b = points.shape[0]
+        b, n = points.shape[:2]
+        features = self._check_features(features, b, n)
         given = [x for x in (positions, directions) if x is not None]
         m = sum(x.shape[1] for x in given)
         if m != self.context or any(x.ndim != 3 or x.shape[::2] != (b, 3) for x in given):
@@ -235,6 +257,8 @@ class SIM3Encoder(nn.Module):
             ctx_t = torch.cat(ctx, dim=1)  # (b, m, 3)
             edge = torch.cat([edge, ctx_t[:, None, None].expand(b, n, self.k, -1, 3)], dim=-2)
         x = self.edge_act(self.edge(edge)).mean(dim=2)  # (b, n, hidden, 3)
+        if features is not None:  # invariant per-channel gate: equivariance is kept
+            x = x * (2 * torch.sigmoid(self.feature_gate(features)))[..., None]
         for lin, act in zip(self.blocks, self.acts):
             feats = [x, x.mean(dim=1, keepdim=True).expand_as(x)]
             if ctx:
@@ -247,6 +271,8 @@ class SIM3Encoder(nn.Module):
             # shares (the global means mixed in), which would flatten the softmax
             y = torch.cat([x - x.mean(dim=1, keepdim=True), p[:, :, None]], dim=-2)
             inv = vn_dot(y, self.point_query(y))  # (b, n, hidden + 1)
+            if features is not None:
+                inv = torch.cat([inv, features], dim=-1)  # (b, n, hidden + 1 + f)
             w = self.keypoint_logits(inv).softmax(dim=1)  # (b, n, K)
             z = torch.cat([z, torch.einsum("bnk,bnd->bkd", w, p)], dim=1)  # (b, latent + K, 3)
         return EncoderOutput(
@@ -256,10 +282,24 @@ class SIM3Encoder(nn.Module):
             invariant=self.readout(z),
         )
 
+    def _check_features(self, features: Tensor | None, b: int, n: int) -> Tensor | None:
+        f = self.point_features
+        if features is None and not f:
+            return None
+        if features is None or features.shape != (b, n, f):
+            got = None if features is None else tuple(features.shape)
+            raise ValueError(
+                f"SIM3Encoder(point_features={f}) needs features of (b={b}, n={n}, {f}) "
+                f"per point; got {got}"
+            )
+        if not bool(torch.isfinite(features).all()):
+            raise ValueError("SIM3Encoder: NaN or inf in the per-point features")
+        return features.to(self.edge.weight.dtype)
+
     def extra_repr(self) -> str:
         return (
             f"hidden={self.hidden}, latent={self.latent}, layers={self.layers}, k={self.k}, "
             f"pooling={self.pooling!r}, group={self.group!r}, keypoints={self.keypoints}, "
-            f"context={self.context}, "
+            f"context={self.context}, point_features={self.point_features}, "
             f"ref_size={float(self.ref_size):.4g}"
         )

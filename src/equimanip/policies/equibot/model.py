@@ -81,6 +81,7 @@ class EquiBotPolicy(Policy):
         super().__init__(config)
         c = config
         self.observes_gravity = "gravity" in c.obs_keys
+        self.observes_rgb = "point_rgb" in c.obs_keys
         n_context = (
             _N_AGENT_VEC + int(self.observes_gravity) if c.encoder_context else 0
         )  # gripper position, its axes, gravity
@@ -93,6 +94,7 @@ class EquiBotPolicy(Policy):
             group=c.group,
             keypoints=c.encoder_keypoints,
             context=n_context,
+            point_features=3 if self.observes_rgb else 0,
         )
         frames = c.n_obs_steps if c.encode_all_frames else 1
         n_cond_vec = (
@@ -173,8 +175,11 @@ class EquiBotPolicy(Policy):
         self.normalizer.set_stats(stats)
 
     # ---------------------------------------------------------------- conditioning
-    def _obs(self, obs: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
-        """-> point cloud (b, t, n, 3), agent_pos (b, t, 13), unit gravity (b, 1, 3) or None."""
+    def _obs(
+        self, obs: Mapping[str, Tensor]
+    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+        """-> point cloud (b, t, n, 3), agent_pos (b, t, 13), unit gravity (b, 1, 3) or None,
+        point colours (b, t, n, 3) or None."""
         c = self.config
         out = []
         for k in ("point_cloud", "agent_pos", "gravity")[: 2 + self.observes_gravity]:
@@ -199,7 +204,25 @@ class EquiBotPolicy(Policy):
         _check_finite(agent, "agent_pos")
         dtype = self.encoder.edge.weight.dtype
         gravity = self._unit_gravity(out[2], dtype) if self.observes_gravity else None
-        return pc[..., :3].to(dtype), agent.to(dtype), gravity
+        rgb = self._point_rgb(obs, pc.shape[:3], dtype) if self.observes_rgb else None
+        return pc[..., :3].to(dtype), agent.to(dtype), gravity, rgb
+
+    @staticmethod
+    def _point_rgb(obs: Mapping[str, Tensor], bt_n: tuple[int, ...], dtype) -> Tensor:
+        """The observation's per-point colours (b, t, n, 3), checked against the cloud's shape."""
+        x = obs.get("obs/point_rgb", obs.get("point_rgb"))
+        if x is None:
+            raise ValueError(
+                f"policy 'equibot' needs observation key 'point_rgb'; got {sorted(obs)} "
+                "(collect the demonstrations with --point-rgb)"
+            )
+        if tuple(x.shape) != (*bt_n, 3):
+            raise ValueError(
+                f"observation 'point_rgb' must be (b, t, n, 3) like point_cloud's "
+                f"{tuple(bt_n)}; got {tuple(x.shape)}"
+            )
+        _check_finite(x, "point_rgb")
+        return x.to(dtype)
 
     @staticmethod
     def _unit_gravity(g: Tensor, dtype: torch.dtype) -> Tensor:
@@ -220,24 +243,24 @@ class EquiBotPolicy(Policy):
     def condition(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Observations (world frame) -> centroid (b, 3), scale (b,), frame Q (b, 3, 3) and the
         U-Net conditions ``cond`` (b, d) (invariant) and ``cond_vec`` (b, e, 3) (equivariant)."""
-        pc, agent, gravity = self._obs(obs)
+        pc, agent, gravity, rgb = self._obs(obs)
         pc = self._subsample(pc)
         b, t, n, _ = pc.shape
         # validate every frame before any network runs (shape, NaN, n < k + 1, zero spread)
         check_point_cloud(pc.reshape(b * t, n, 3), self.config.knn_k, name="point_cloud")
         frames = pc if self.config.encode_all_frames else pc[:, -1:]
         f = frames.shape[1]
-        context = {}
+        inputs = {}
+        if rgb is not None:  # the same evenly spaced points as the cloud's
+            inputs["features"] = self._subsample(rgb)[:, -f:].reshape(b * f, n, 3)
         if self.encoder.context:  # each encoded frame's gripper pose (+ gravity), world frame
             grip = agent[:, -f:].reshape(b * f, 13)
             dirs = [vectors_of_kind(grip, AGENT_POS_COMPONENTS, "direction")]
             if gravity is not None:
                 dirs.append(gravity.expand(b, f, 3).reshape(b * f, 1, 3))
-            context = {
-                "positions": vectors_of_kind(grip, AGENT_POS_COMPONENTS, "position"),
-                "directions": torch.cat(dirs, dim=1),
-            }
-        enc = self.encoder(frames.reshape(b * f, n, 3), **context)
+            inputs["positions"] = vectors_of_kind(grip, AGENT_POS_COMPONENTS, "position")
+            inputs["directions"] = torch.cat(dirs, dim=1)
+        enc = self.encoder(frames.reshape(b * f, n, 3), **inputs)
         centroid = enc.centroid.reshape(b, f, 3)[:, -1]  # the latest frame canonicalises
         scale = enc.scale.reshape(b, f)[:, -1]
         vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)
