@@ -58,6 +58,7 @@ def test_layout_keys_shapes_dtypes(store2: Path) -> None:
     assert attrs["task"] == TASK and attrs["setting"] == "canonical"
     assert attrs["seeds"] == [0, 1] and attrs["n_points"] == 64
     assert attrs["noise"] == 0.0 and attrs["perturb"] == 0.0 and attrs["gripper_points"] is True
+    assert attrs["start_noise"] == 0.0 and attrs["point_rgb"] is False
     assert len(attrs["keyframe_names"]) == 2 and "grasp" in attrs["keyframe_names"][0]
     assert np.asarray(attrs["scene_transforms"]).shape == (2, 4, 4)
     assert "equimanip_version" in attrs
@@ -152,6 +153,18 @@ def test_point_colours_are_stored_with_their_cloud(tmp_path: Path) -> None:
     rgb = np.asarray(store["point_rgb"][...])
     assert rgb.shape == store["point_cloud"].shape and rgb.dtype == np.float32
     assert 0.0 <= rgb.min() and rgb.max() <= 1.0 and len(np.unique(rgb.round(3), axis=0)) > 1
+
+
+def test_start_noise_is_recorded_and_moves_the_first_observation(tmp_path: Path) -> None:
+    out = tmp_path / "start.zarr"
+    assert main(_args(out, episodes=1, start_noise=0.05)) == 0
+    store = ReplayStore.open(out)
+    assert store.attrs["start_noise"] == 0.05
+    first = np.asarray(store["agent_pos"][0, :3])
+    assert 0.005 < np.abs(first[:2]).max() <= 0.1 and abs(first[2] - 0.3) < 1e-3
+    with pytest.raises(ValueError, match="start_noise"):
+        main(_args(tmp_path / "bad.zarr", episodes=1, start_noise=-1.0))
+    assert not (tmp_path / "bad.zarr").exists()
 
 
 def test_failed_episodes_are_never_written(tmp_path: Path, monkeypatch) -> None:

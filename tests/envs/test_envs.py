@@ -157,6 +157,33 @@ def test_observation_maps_by_g():
     )
 
 
+def test_start_noise_moves_the_start_only_and_maps_by_g():
+    """`start_noise` σ > 0 starts the gripper at a horizontal canonical offset (|each axis| ≤ 2σ,
+    fixed per seed) above the same scene; the offset moves with g; σ = 0 is the fixed start."""
+    g = sample_transform("sim3", 5)
+    fixed = make("open_drawer", obs_mode="state")
+    noisy = make("open_drawer", obs_mode="state", start_noise=0.05)
+    moved = make("open_drawer", obs_mode="state", start_noise=0.05, transform=g)
+    o0, o1, o2 = (e.reset(seed=4)[0] for e in (fixed, noisy, moved))
+    off = noisy.start_offset(4)
+    assert off[2] == 0.0 and 0.005 < np.abs(off[:2]).max() <= 0.1
+    np.testing.assert_array_equal(fixed.start_offset(4), np.zeros(3))
+    np.testing.assert_allclose(o1["agent_pos"][:3], o0["agent_pos"][:3] + off, atol=2e-4)
+    np.testing.assert_allclose(o1["agent_pos"][3:], o0["agent_pos"][3:], atol=1e-4)
+    np.testing.assert_array_equal(o1["state"], o0["state"])  # the same scene for the seed
+    assert not np.allclose(noisy.start_offset(5), off)
+    s = float(g.scale)
+    torch.testing.assert_close(
+        torch.from_numpy(o2["agent_pos"]).double(),
+        g.apply_agent_pos(torch.from_numpy(o1["agent_pos"]).double()),
+        atol=1e-5 * max(s, 1.0),
+        rtol=1e-5,
+    )
+    for bad in (-0.01, float("nan"), 0.5):
+        with pytest.raises(ValueError, match="start_noise"):
+            make("open_drawer", obs_mode="state", start_noise=bad)
+
+
 def test_per_ray_depth_scales_by_s():
     from equimanip.envs.sensors import per_ray_depth
 

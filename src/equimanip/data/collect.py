@@ -52,6 +52,9 @@ class Args:
     # DART: std (canonical metres) of a smooth offset on the executed action during the expert's
     # free-space approach; the stored action stays the expert's (it steers back to its path)
     perturb: float = 0.0
+    # std (canonical m) of the gripper's horizontal start offset (0: the fixed start above the
+    # table centre, as every evaluation starts): the start no longer tells where the target is
+    start_noise: float = 0.0
     max_attempts_factor: float = 2.0  # give up after ceil(episodes * factor) attempts
     n_points: int = 1024  # point-cloud size
     table_points: bool = True  # False: crop the cloud above the table (objects + gripper only)
@@ -207,6 +210,7 @@ def main(args: Args) -> int:
         table_points=args.table_points,
         gripper_points=args.gripper_points,
         point_rgb=args.point_rgb,
+        start_noise=args.start_noise,
     )
     max_attempts = int(math.ceil(args.episodes * args.max_attempts_factor))
     episodes, infos, seeds = [], [], []
@@ -266,6 +270,7 @@ def main(args: Args) -> int:
         "point_rgb": args.point_rgb,
         "noise": args.noise,
         "perturb": args.perturb,
+        "start_noise": args.start_noise,
         "control_hz": 10,
         "step_convention": "step t holds the observation before action t",
         "keyframe_convention": "global step t whose action a_t reaches an expert waypoint",

@@ -51,6 +51,7 @@ OBS_MODES = {
 TRANSLATION_RANGE = 1.0  # se3 / sim3: translation uniform in [-1, 1]^3 m
 SCALE_RANGE = (0.5, 2.0)  # sim3: log-uniform scale
 SETTLE_STEPS = 5  # control steps of settling at reset (gripper holds its start pose)
+MAX_START_NOISE = 0.1  # m: at 2σ the start stays above the table, clear of the fixtures
 
 
 def rotation_6d_to_matrix_np(d6: np.ndarray) -> np.ndarray:
@@ -125,6 +126,7 @@ class EquiManipEnv(gym.Env):
         table_points: bool = True,
         gripper_points: bool = True,
         point_rgb: bool = False,
+        start_noise: float = 0.0,
     ):
         if setting not in SETTINGS:
             raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
@@ -132,6 +134,10 @@ class EquiManipEnv(gym.Env):
             raise ValueError(f"obs_mode must be one of {tuple(OBS_MODES)}, got {obs_mode!r}")
         if n_points <= 0:
             raise ValueError(f"n_points must be > 0, got {n_points}")
+        if not (0.0 <= start_noise <= MAX_START_NOISE):
+            raise ValueError(
+                f"start_noise must be in [0, {MAX_START_NOISE}] (canonical m), got {start_noise!r}"
+            )
         self.task = task
         self.setting = setting
         self.obs_mode = obs_mode
@@ -139,6 +145,7 @@ class EquiManipEnv(gym.Env):
         self.table_points = bool(table_points)
         self.gripper_points = bool(gripper_points)
         self.point_rgb = bool(point_rgb)
+        self.start_noise = float(start_noise)
         self._fixed = check_transform(transform) if transform is not None else None
         self._next_seed = int(seed)
         self.max_steps = int(max_steps or task.max_steps)
@@ -246,11 +253,25 @@ class EquiManipEnv(gym.Env):
         self.steps = 0
         self._success = False
         self.task.reset(self)
-        hold = self.canonical_to_world_action(GRIPPER_START_POS, GRIPPER_START_ROT, -1.0)
-        for _ in range(SETTLE_STEPS):
+        start = GRIPPER_START_POS + self.start_offset(int(seed))
+        hold = self.canonical_to_world_action(start, GRIPPER_START_ROT, -1.0)
+        moves = int(np.ceil(np.linalg.norm(start - GRIPPER_START_POS) / 0.1))  # 0.1·s m a step
+        for _ in range(moves + SETTLE_STEPS):
             self._apply(hold)
         self._expert = None
         return self._obs(), {"instruction": self.instruction, "seed": int(seed)}
+
+    def start_offset(self, seed: int) -> np.ndarray:
+        """(3,) canonical offset of the gripper's start from GRIPPER_START_POS for ``seed``: zero
+        unless ``start_noise`` σ > 0, then horizontal, each axis N(0, σ²) clipped to ±2σ (its own
+        generator: the scene drawn for the seed is the same with or without it)."""
+        if self.start_noise == 0.0:
+            return np.zeros(3)
+        rng = np.random.default_rng([int(seed), 0x57A27])
+        xy = np.clip(
+            rng.normal(0.0, self.start_noise, 2), -2 * self.start_noise, 2 * self.start_noise
+        )
+        return np.array([xy[0], xy[1], 0.0])
 
     def _apply(self, action: np.ndarray) -> None:
         g = self._g
