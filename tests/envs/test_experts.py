@@ -43,3 +43,15 @@ def test_noisy_expert_and_rate_function():
 def test_expert_success_ten_seeds(task, setting):
     rate = expert_success_rate(task, setting, range(10))
     np.testing.assert_array_less(0.95 - 1e-9, rate)
+
+
+@pytest.mark.parametrize("shift", [-0.005, 0.005])
+def test_drawer_grasp_is_inside_its_depth_tolerance(monkeypatch, shift):
+    """The expert's grasp must not sit at the edge of the depth window in which a grasp opens the
+    drawer (a policy that imitates it with ±5 mm of error then fails on one side): measured, the
+    window spans the handle's centre to ~3 cm past it, and the expert grasps 1.5 cm past it."""
+    from equimanip.envs.tasks import OpenDrawer
+
+    monkeypatch.setattr(OpenDrawer, "GRASP_DEPTH", OpenDrawer.GRASP_DEPTH + shift)
+    for seed in (0, 3):
+        assert expert_rollout("open_drawer", seed=seed).success, (shift, seed)

@@ -405,7 +405,12 @@ class OpenDrawer(Task):
 
     name = "open_drawer"
     max_steps = 100
-    HANDLE = (0.131, 0.0, 0.09)  # the handle's centre in the drawer frame (the grasp point)
+    HANDLE = (0.131, 0.0, 0.09)  # the handle's centre in the drawer frame
+    # The expert's TCP stops this far past the handle's centre (canonical m). A grasp opens the
+    # drawer from the centre to ~3 cm past it and never 2.5 mm short of it (expert rollouts with
+    # the grasp shifted), so a grasp at the centre sat on the window's edge and a policy that
+    # imitated it to within a few mm failed whenever it stopped short; 1.5 cm is the middle.
+    GRASP_DEPTH = 0.015
 
     def build(self, scene, rng):
         xy, yaw = _facing(rng, rng.uniform(0.22, 0.3), spread=0.5)
@@ -473,7 +478,7 @@ class OpenDrawer(Task):
     def plan(self, env):
         _, Rc = env.body_pose("cabinet")
         n = Rc[:, 0]
-        h = _local(env, "drawer", self.HANDLE)
+        h = _local(env, "drawer", self.HANDLE) - self.GRASP_DEPTH * n
         R = _horizontal(n, fingers_vertical=True)
         pre = h + 0.1 * n
         pulled = h + 0.14 * n
