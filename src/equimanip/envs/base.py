@@ -51,7 +51,7 @@ OBS_MODES = {
 TRANSLATION_RANGE = 1.0  # se3 / sim3: translation uniform in [-1, 1]^3 m
 SCALE_RANGE = (0.5, 2.0)  # sim3: log-uniform scale
 SETTLE_STEPS = 5  # control steps of settling at reset (gripper holds its start pose)
-MAX_START_NOISE = 0.1  # m: at 2σ the start stays above the table, clear of the fixtures
+MAX_START_NOISE = 0.1  # m: the offset (≤ 2σ a side) keeps the start over the table, 0.3 m up
 
 
 def rotation_6d_to_matrix_np(d6: np.ndarray) -> np.ndarray:
