@@ -233,3 +233,26 @@ def test_periodic_eval_callback_gets_ema_policy(tmp_path):
     evals = [r for r in read_log(tmp_path / "r" / "log.jsonl") if "eval/canonical/success" in r]
     assert [(r["step"], r["eval/canonical/success"]) for r in evals] == [(3, 0.25), (6, 0.25)]
     assert not res.policy.training
+
+
+def test_compile_trains_the_same_policy(tmp_path, monkeypatch):
+    """``compile=True`` sends the loss through ``torch.compile`` (here its ``eager`` backend: the
+    dynamo capture without inductor's minutes of C++ compilation) and trains the same weights."""
+    real_compile, compiled = torch.compile, []
+
+    def eager_compile(module, **kw):
+        compiled.append(type(module).__name__)
+        return real_compile(module, backend="eager", **kw)
+
+    monkeypatch.setattr(torch, "compile", eager_compile)
+    ds = FakeDataset(n=20)
+    plain = train(_policy(), ds, _cfg(ckpt_every=0), tmp_path / "plain", export=False)
+    assert compiled == []
+    torch._dynamo.reset()
+    fast = train(_policy(), ds, _cfg(ckpt_every=0, compile=True), tmp_path / "fast", export=False)
+    assert compiled == ["_LossModule"]
+    a, b = _losses(tmp_path / "plain"), _losses(tmp_path / "fast")
+    assert sorted(b) == list(range(1, 9))
+    torch.testing.assert_close([b[s] for s in sorted(b)], [a[s] for s in sorted(a)])
+    for (k, v), (_, w) in zip(plain.policy.state_dict().items(), fast.policy.state_dict().items()):
+        torch.testing.assert_close(w, v, msg=k)

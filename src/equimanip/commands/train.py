@@ -44,7 +44,8 @@ class Args:
     CPU preset, tiny = test sizes); set: policy-config overrides ``key=value`` (JSON values;
     nested fields with dots, e.g. ``unet.down_dims=[64,128,256]``); resume: continue the run in
     ``out`` exactly (its saved policy config is used); eval_*: periodic rollouts of the EMA policy
-    (eval_task defaults to the store's task).
+    (eval_task defaults to the store's task); compile: ``torch.compile`` the loss (the first step
+    pays minutes of compilation, counted in ``minutes``).
     """
 
     policy: str
@@ -73,6 +74,7 @@ class Args:
     eval_settings: tuple[str, ...] = ("canonical",)
     eval_episodes: int = 10
     eval_workers: int = 1
+    compile: bool = False
 
     def __post_init__(self) -> None:
         self.data, self.out = Path(self.data), Path(self.out)
@@ -196,6 +198,7 @@ def main(args: Args) -> int:
         eval_settings=args.eval_settings,
         eval_episodes=args.eval_episodes,
         eval_workers=args.eval_workers,
+        compile=args.compile,
     )
     main_rank = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes
     args.out.mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,11 @@ class TrainConfig:
     ``calibration_steps`` (a shared machine's speed drifts); the length is stored in the
     checkpoint, and a resume goes on re-estimating it.
 
+    ``compile``: run the loss (forward; backward through AOTAutograd) through ``torch.compile``.
+    The first step pays the compilation (minutes on a CPU), which the ``minutes`` budget and the
+    speed estimate count like any other time; the steps after it are faster (the many small ops
+    of the vector-neuron U-Net fuse).
+
     ``batch_size`` is the global batch: under ``torchrun`` each of the ``w`` processes draws
     ``batch_size // w`` samples (it must divide).
     """
@@ -53,6 +58,7 @@ class TrainConfig:
     progress: bool = True
     find_unused_parameters: bool = False
     calibration_steps: int = 20
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.steps is None and self.minutes is None:

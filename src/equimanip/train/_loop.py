@@ -331,6 +331,10 @@ def _train(
             device_ids=[device.index] if device.type == "cuda" else None,
             find_unused_parameters=cfg.find_unused_parameters,
         )
+    if cfg.compile:
+        # the loss module (DDP-wrapped or not) as one compiled callable; the policy itself stays
+        # uncompiled, so its state dict, the EMA copy and the exported weights are unchanged
+        model = torch.compile(model)
     sampler = ResumableSampler(
         n,
         batch_size=per_rank,
