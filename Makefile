@@ -15,10 +15,11 @@ MINUTES_EQUIBOT ?= 30
 EPISODES ?= 100
 HARD_TASK ?= open_drawer
 # the CPU training recipe every repro run uses (README "Measured"); the learning rate per
-# policy (EquiBot's vector-neuron U-Net trains best at 1e-3, dp3's at 3e-4)
+# policy (EquiBot's vector-neuron U-Net trains best at 1e-3, dp3's at 3e-4); EquiBot through
+# torch.compile (~5.5 min of its 30 compile, then ~1.6x the steps/s: README "Measured")
 RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
-LR_DP3 := 3e-4
-LR_EQUIBOT := 1e-3
+DP3_FLAGS := --lr 3e-4
+EQUIBOT_FLAGS := --lr 1e-3 --compile
 
 .PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot
 
@@ -63,20 +64,20 @@ $(RUNS)/%_10.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.
 
 # dp3 on 10 canonical demos, evaluated in canonical / se3 / sim3
 repro-baselines: $(RUNS)/pick_place_10.zarr
-	$(EQ) train --policy dp3 $(RECIPE) --lr $(LR_DP3) --data $< --out $(RUNS)/dp3_pick_place \
+	$(EQ) train --policy dp3 $(RECIPE) $(DP3_FLAGS) --data $< --out $(RUNS)/dp3_pick_place \
 	  --minutes $(MINUTES_BASELINE)
 	$(EQ) eval --run $(RUNS)/dp3_pick_place --settings canonical,se3,sim3 \
 	  --episodes $(EPISODES) --workers 2 --no-progress
 
 repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 	for task in pick_place $(HARD_TASK); do \
-	  $(EQ) train --policy equibot $(RECIPE) --lr $(LR_EQUIBOT) --data $(RUNS)/$${task}_10.zarr \
+	  $(EQ) train --policy equibot $(RECIPE) $(EQUIBOT_FLAGS) --data $(RUNS)/$${task}_10.zarr \
 	    --out $(RUNS)/equibot_$$task --minutes $(MINUTES_EQUIBOT) && \
 	  $(EQ) eval --run $(RUNS)/equibot_$$task --settings canonical,se3,sim3 \
 	    --episodes $(EPISODES) --workers 2 --no-progress || exit 1; \
 	done
 	# dp3 beside it on the harder task, for as long (pick_place's dp3 is repro-baselines)
-	$(EQ) train --policy dp3 $(RECIPE) --lr $(LR_DP3) --data $(RUNS)/$(HARD_TASK)_10.zarr \
+	$(EQ) train --policy dp3 $(RECIPE) $(DP3_FLAGS) --data $(RUNS)/$(HARD_TASK)_10.zarr \
 	  --out $(RUNS)/dp3_$(HARD_TASK) --minutes $(MINUTES_EQUIBOT)
 	$(EQ) eval --run $(RUNS)/dp3_$(HARD_TASK) --settings canonical,se3,sim3 \
 	  --episodes $(EPISODES) --workers 2 --no-progress

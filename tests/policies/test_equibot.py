@@ -534,3 +534,27 @@ def test_config_presets_and_invariants():
     assert not paper.encoder_context and paper.encoder_keypoints == 0  # the paper's encoder
     with pytest.raises(ValueError, match="group"):
         EquiBotConfig(group="so3")
+
+
+def test_compiled_loss_equals_eager():
+    """The trainer's ``compile`` path: the loss captured by dynamo with static shapes (the
+    trainer's ``dynamic=False``; ``aot_eager`` runs AOTAutograd's forward and backward graphs
+    without inductor's C++ compilation) gives the eager loss and gradients."""
+    pol = _fitted().float().train()
+    batch = {k: v.float() for k, v in _batch(seed=5).items()}
+
+    def loss_and_grads(fn):
+        torch.manual_seed(0)  # the same diffusion noise and steps in both
+        pol.zero_grad(set_to_none=True)
+        loss, _ = fn(batch)
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in pol.parameters() if p.grad is not None]
+
+    torch._dynamo.reset()
+    compiled = torch.compile(pol.compute_loss, backend="aot_eager", dynamic=False)
+    loss_c, grads_c = loss_and_grads(compiled)
+    loss_e, grads_e = loss_and_grads(pol.compute_loss)
+    torch.testing.assert_close(loss_c, loss_e, rtol=1e-5, atol=1e-7)
+    assert len(grads_c) == len(grads_e) > 0
+    for gc, ge in zip(grads_c, grads_e):
+        torch.testing.assert_close(gc, ge, rtol=1e-4, atol=1e-6)

@@ -333,8 +333,10 @@ def _train(
         )
     if cfg.compile:
         # the loss module (DDP-wrapped or not) as one compiled callable; the policy itself stays
-        # uncompiled, so its state dict, the EMA copy and the exported weights are unchanged
-        model = torch.compile(model)
+        # uncompiled, so its state dict, the EMA copy and the exported weights are unchanged;
+        # static shapes (every step's batch has the same size): dynamo's automatic dynamic
+        # shapes turn the action chunk's length symbolic and torch.randn(shape) then fails
+        model = torch.compile(model, dynamic=False)
     sampler = ResumableSampler(
         n,
         batch_size=per_rank,

@@ -58,6 +58,8 @@ _FIT_MAX_FRAMES = 4096
 
 
 def _check_finite(x: Tensor, key: str) -> None:
+    if torch.compiler.is_compiling():  # a data-dependent branch would break the graph
+        return
     if bool(torch.isnan(x).any()):
         raise ValueError(f"NaN in batch key {key!r}")
     if bool(torch.isinf(x).any()):
