@@ -64,7 +64,14 @@ from ...nn._vector_neurons import (
     vn_dot,
 )
 
-__all__ = ["EncoderOutput", "GROUPS", "POOLINGS", "SIM3Encoder", "check_point_cloud"]
+__all__ = [
+    "EncoderOutput",
+    "GROUPS",
+    "POOLINGS",
+    "SIM3Encoder",
+    "check_finite",
+    "check_point_cloud",
+]
 
 POOLINGS = ("mean", "max")
 GROUPS = ("sim3", "se3")
@@ -83,6 +90,17 @@ class EncoderOutput:
     invariant: Tensor  # (b, 3 c)
 
 
+def check_finite(x: Tensor, key: str) -> None:
+    """ValueError naming batch key ``key`` if ``x`` holds NaN or inf; skipped while
+    ``torch.compile`` traces (a data-dependent branch would break the graph)."""
+    if torch.compiler.is_compiling():
+        return
+    if bool(torch.isnan(x).any()):
+        raise ValueError(f"NaN in batch key {key!r}")
+    if bool(torch.isinf(x).any()):
+        raise ValueError(f"inf in batch key {key!r}")
+
+
 def check_point_cloud(points: Tensor, k: int, name: str = "point_cloud") -> tuple[Tensor, Tensor]:
     """Validate ``(b, n, 3)`` points; return their centroid ``(b, 3)`` and mean spread ``(b,)``.
 
@@ -97,10 +115,7 @@ def check_point_cloud(points: Tensor, k: int, name: str = "point_cloud") -> tupl
     n = points.shape[1]
     if n < k + 1:
         raise ValueError(f"{name} has n={n} points, fewer than k + 1 = {k + 1} (k={k} neighbours)")
-    if bool(torch.isnan(points).any()):
-        raise ValueError(f"NaN in batch key {name!r}")
-    if bool(torch.isinf(points).any()):
-        raise ValueError(f"inf in batch key {name!r}")
+    check_finite(points, name)
     centroid = points.mean(dim=1)  # (b, 3)
     spread = (points - centroid[:, None]).norm(dim=-1).mean(dim=1)  # (b,)
     floor = torch.clamp_min(_REL_DEGENERATE * centroid.norm(dim=-1), _ABS_DEGENERATE)

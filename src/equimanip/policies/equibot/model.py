@@ -43,7 +43,7 @@ from .canon import (
     vectors_of_kind,
 )
 from .config import EquiBotConfig
-from .encoder import SIM3Encoder, check_point_cloud
+from .encoder import SIM3Encoder, check_finite, check_point_cloud
 from .unet import VecConditionalUnet1d
 
 __all__ = ["EquiBotPolicy"]
@@ -55,15 +55,6 @@ _N_AGENT_SCA = len(AGENT_POS_COMPONENTS) - _N_AGENT_VEC  # 1
 _N_ACT_VEC = sum(c.is_vector for c in ACTION_COMPONENTS)  # 3
 _N_ACT_SCA = len(ACTION_COMPONENTS) - _N_ACT_VEC  # 1
 _FIT_MAX_FRAMES = 4096
-
-
-def _check_finite(x: Tensor, key: str) -> None:
-    if torch.compiler.is_compiling():  # a data-dependent branch would break the graph
-        return
-    if bool(torch.isnan(x).any()):
-        raise ValueError(f"NaN in batch key {key!r}")
-    if bool(torch.isinf(x).any()):
-        raise ValueError(f"inf in batch key {key!r}")
 
 
 def _flat(vectors: Tensor, scalars: Tensor) -> Tensor:
@@ -203,7 +194,7 @@ class EquiBotPolicy(Policy):
             raise ValueError(
                 f"observation 'agent_pos' must be (b, t, 13); got {tuple(agent.shape)}"
             )
-        _check_finite(agent, "agent_pos")
+        check_finite(agent, "agent_pos")
         dtype = self.encoder.edge.weight.dtype
         gravity = self._unit_gravity(out[2], dtype) if self.observes_gravity else None
         rgb = self._point_rgb(obs, pc.shape[:3], dtype) if self.observes_rgb else None
@@ -223,7 +214,7 @@ class EquiBotPolicy(Policy):
                 f"observation 'point_rgb' must be (b, t, n, 3) like point_cloud's "
                 f"{tuple(bt_n)}; got {tuple(x.shape)}"
             )
-        _check_finite(x, "point_rgb")
+        check_finite(x, "point_rgb")
         return x.to(dtype)
 
     @staticmethod
@@ -232,7 +223,7 @@ class EquiBotPolicy(Policy):
         canonicalisation leaves it unchanged)."""
         if g.ndim != 3 or g.shape[-1] != 3:
             raise ValueError(f"observation 'gravity' must be (b, t, 3); got {tuple(g.shape)}")
-        _check_finite(g, "gravity")
+        check_finite(g, "gravity")
         g = g[:, -1:].to(dtype)
         norm = g.norm(dim=-1, keepdim=True)
         if bool((norm < 1e-6).any()):
@@ -352,7 +343,7 @@ class EquiBotPolicy(Policy):
                 f"batch['action'] must be (b, horizon={c.horizon}, "
                 f"{c.action_dim}); got {tuple(a.shape)}"
             )
-        _check_finite(a, "action")
+        check_finite(a, "action")
         return a.to(self.encoder.edge.weight.dtype)
 
     def _canonical_action(self, a: Tensor, cnd: Mapping[str, Tensor]) -> Tensor:
