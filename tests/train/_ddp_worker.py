@@ -32,4 +32,7 @@ save_file(
     {k: v.contiguous() for k, v in policy.state_dict().items()},
     str(out / f"rank{os.environ['RANK']}.safetensors"),
 )
-print("done", os.environ["RANK"], res.steps, flush=True)
+# one write per line: print's separate writes of the two ranks interleaved on the shared pipe
+# ("donedone 0 4\n 1 4"); a short write to a pipe is atomic
+sys.stdout.write(f"done {os.environ['RANK']} {res.steps}\n")
+sys.stdout.flush()
