@@ -1,5 +1,6 @@
 """Run by test_ddp.py under ``python -m torch.distributed.run --nproc_per_node 2``."""
 
+import glob
 import os
 import sys
 from pathlib import Path
@@ -32,6 +33,10 @@ save_file(
     {k: v.contiguous() for k, v in policy.state_dict().items()},
     str(out / f"rank{os.environ['RANK']}.safetensors"),
 )
+# gloo's threads must be gone once train() returns: a process group kept alive past
+# destroy_process_group dies in interpreter teardown, now and then with SIGABRT
+threads = sorted(open(p).read().strip() for p in glob.glob("/proc/self/task/*/comm"))
+(out / f"threads{os.environ['RANK']}.txt").write_text("\n".join(threads))
 # one write per line: print's separate writes of the two ranks interleaved on the shared pipe
 # ("donedone 0 4\n 1 4"); a short write to a pipe is atomic
 sys.stdout.write(f"done {os.environ['RANK']} {res.steps}\n")

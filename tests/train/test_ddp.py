@@ -34,6 +34,9 @@ def test_torchrun_two_process_gloo(tmp_path):
     w1 = load_file(str(tmp_path / "rank1.safetensors"))
     for k in w0:  # gradients were averaged: both replicas stay identical
         torch.testing.assert_close(w0[k], w1[k], rtol=0, atol=0, msg=k)
+    for rank in (0, 1):  # the process group was freed, not left to interpreter teardown
+        threads = (tmp_path / f"threads{rank}.txt").read_text().split()
+        assert not [t for t in threads if "gloo" in t], (rank, threads)
     log = read_log(tmp_path / "run" / "log.jsonl")  # only rank 0 logs
     assert [r["step"] for r in log] == [1, 2, 3, 4]
     ck = load_checkpoint(tmp_path / "run")

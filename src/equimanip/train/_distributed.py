@@ -52,6 +52,13 @@ def setup_distributed(device: str) -> DistInfo:
         backend = "nccl" if dev.type == "cuda" else "gloo"
         if dev.type == "cuda":
             torch.cuda.set_device(dev)
+        # DDP imports torch.distributed.nn.functional, whose functions take `group=group.WORLD`
+        # as a default argument: imported after the group exists, ten defaults keep it alive past
+        # destroy_process_group, and gloo's threads then die in interpreter teardown (rank exits
+        # with SIGABRT, "terminate called without an active exception", now and then). Imported
+        # first, the defaults are None.
+        import torch.distributed.nn.functional  # noqa: F401
+
         dist.init_process_group(backend=backend)
         initialized_here = True
     if dist.is_initialized():
