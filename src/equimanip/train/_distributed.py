@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import os
 from dataclasses import dataclass
 
@@ -57,7 +58,7 @@ def setup_distributed(device: str) -> DistInfo:
         # destroy_process_group, and gloo's threads then die in interpreter teardown (rank exits
         # with SIGABRT, "terminate called without an active exception", now and then). Imported
         # first, the defaults are None.
-        import torch.distributed.nn.functional  # noqa: F401
+        importlib.import_module("torch.distributed.nn.functional")
 
         dist.init_process_group(backend=backend)
         initialized_here = True
