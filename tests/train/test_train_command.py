@@ -57,6 +57,28 @@ def test_train_cli_dp3_then_resume(tmp_path, store_path):
         torch.testing.assert_close(v, ck["ema"][k], rtol=0, atol=0)
 
 
+def test_train_cli_resume_refuses_other_data(tmp_path, store_path):
+    other = tmp_path / "other.zarr"
+    make_synthetic_store(other, n_episodes=2, episode_len=20, n_points=32)
+    out = tmp_path / "run"
+    common = dict(
+        policy="dp3",
+        out=out,
+        batch_size=8,
+        preset="tiny",
+        set=("horizon=8", "n_action_steps=4"),
+        device="cpu",
+        warmup=1,
+        progress=False,
+    )
+    assert main(Args(data=store_path, steps=2, **common)) == 0
+    saved = (out / "data.json").read_text()
+    with pytest.raises(ValueError, match="resume: episodes=2 .* started on episodes=3"):
+        main(Args(data=other, steps=4, resume=True, **common))
+    assert (out / "data.json").read_text() == saved  # the record of the run's data is kept
+    assert load_checkpoint(out)["step"] == 2
+
+
 def test_train_cli_missing_key_names_it(tmp_path):
     path = tmp_path / "s.zarr"
     make_synthetic_store(path, n_episodes=2, episode_len=20, n_points=16)

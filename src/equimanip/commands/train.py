@@ -138,6 +138,33 @@ def _make_eval_fn(args: Args, task: str, data_info: dict):
     return eval_fn
 
 
+# what makes two stores the same training data; the path may change (a moved store)
+_DATA_FIELDS = (
+    "episodes",
+    "samples",
+    "task",
+    "setting",
+    "n_points",
+    "table_points",
+    "gripper_points",
+    "point_rgb",
+)
+
+
+def _check_same_data(saved_path: Path, data_info: dict) -> None:
+    """A resumed run must train on the data it started on (its data.json is not overwritten)."""
+    if not saved_path.is_file():
+        return
+    saved = json.loads(saved_path.read_text())
+    for key in _DATA_FIELDS:
+        if key in saved and saved[key] != data_info[key]:
+            raise ValueError(
+                f"resume: {key}={data_info[key]!r} in data {data_info['data']!r}, but the run "
+                f"started on {key}={saved[key]!r} ({saved.get('data')!r}): resume with the run's "
+                "own data, or train into a new out"
+            )
+
+
 def main(args: Args) -> int:
     """Train; returns 0 on success."""
     saved = args.out / "policy.json"
@@ -200,6 +227,8 @@ def main(args: Args) -> int:
         eval_workers=args.eval_workers,
         compile=args.compile,
     )
+    if args.resume:
+        _check_same_data(args.out / "data.json", data_info)
     main_rank = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes
     args.out.mkdir(parents=True, exist_ok=True)
     if main_rank:

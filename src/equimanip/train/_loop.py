@@ -254,6 +254,13 @@ def _train(
                 f"checkpoint {str(ckpt['path'])!r} is from policy {saved.get('name')!r} "
                 f"({saved.get('class')}), not {identity['name']!r} ({identity['class']})"
             )
+        saved_n = ckpt["state"].get("dataset_len")  # None in checkpoints older than the field
+        if saved_n is not None and int(saved_n) != n:
+            raise ValueError(
+                f"resume: checkpoint {str(ckpt['path'])!r} was trained on a dataset of {saved_n} "
+                f"samples, this one has {n}: resume with the run's own data, or train into a new "
+                "out_dir"
+            )
         try:
             policy.load_state_dict(ckpt["model"])
         except RuntimeError as e:
@@ -390,6 +397,7 @@ def _train(
         rng_json = [{k: v for k, v in s.items() if k not in ("torch", "cuda")} for s in snaps]
         state = {
             "batches": batches,
+            "dataset_len": n,  # an exact resume needs the same samples: checked on resume
             "elapsed_s": elapsed(),
             "world_size": info.world_size,
             "scheduler": json.loads(json.dumps(scheduler.state_dict())),
