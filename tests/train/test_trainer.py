@@ -134,10 +134,13 @@ def test_refuses_existing_run_and_other_policy(tmp_path):
     with pytest.raises(ValueError, match="from policy 'fake'"):
         train(OtherPolicy(), ds, _cfg(steps=4), tmp_path / "run", resume=True, export=False)
     # another dataset: the exact resume's batches would differ; refused before anything is written
-    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*")}
+    def files():
+        return {str(p): p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*")}
+
+    before = files()
     with pytest.raises(ValueError, match="dataset of 16 samples, this one has 24"):
         train(_policy(), FakeDataset(n=24), _cfg(steps=4), tmp_path / "run", resume=True)
-    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*")} == before
+    assert files() == before
 
 
 def test_nan_batch_names_key(tmp_path):
