@@ -133,6 +133,7 @@ def test_refuses_existing_run_and_other_policy(tmp_path):
         train(_policy(), ds, _cfg(steps=2), tmp_path / "run", export=False)
     with pytest.raises(ValueError, match="from policy 'fake'"):
         train(OtherPolicy(), ds, _cfg(steps=4), tmp_path / "run", resume=True, export=False)
+
     # another dataset: the exact resume's batches would differ; refused before anything is written
     def files():
         return {str(p): p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*")}
