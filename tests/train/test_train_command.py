@@ -27,22 +27,21 @@ def test_build_policy_config_overrides():
         Args(policy="dp3", data="x", out="y", preset="huge")
 
 
+# a dp3 small enough to train a few steps in a test
+_TINY_DP3 = dict(
+    policy="dp3",
+    batch_size=8,
+    preset="tiny",
+    set=("horizon=8", "n_action_steps=4"),
+    device="cpu",
+    warmup=1,
+    progress=False,
+)
+
+
 def test_train_cli_dp3_then_resume(tmp_path, store_path):
     out = tmp_path / "run"
-    common = dict(
-        policy="dp3",
-        data=store_path,
-        out=out,
-        batch_size=8,
-        preset="tiny",
-        set=("horizon=8", "n_action_steps=4"),
-        device="cpu",
-        log_every=1,
-        ckpt_every=2,
-        warmup=1,
-        lr=1e-3,
-        progress=False,
-    )
+    common = dict(_TINY_DP3, data=store_path, out=out, log_every=1, ckpt_every=2, lr=1e-3)
     assert main(Args(steps=2, **common)) == 0
     policy = load_policy(out / "policy", name="dp3")
     assert policy.config.horizon == 8
@@ -61,16 +60,7 @@ def test_train_cli_resume_refuses_other_data(tmp_path, store_path):
     other = tmp_path / "other.zarr"
     make_synthetic_store(other, n_episodes=2, episode_len=20, n_points=32)
     out = tmp_path / "run"
-    common = dict(
-        policy="dp3",
-        out=out,
-        batch_size=8,
-        preset="tiny",
-        set=("horizon=8", "n_action_steps=4"),
-        device="cpu",
-        warmup=1,
-        progress=False,
-    )
+    common = dict(_TINY_DP3, out=out)
     assert main(Args(data=store_path, steps=2, **common)) == 0
     saved = (out / "data.json").read_text()
     with pytest.raises(ValueError, match="resume: episodes=2 .* started on episodes=3"):
