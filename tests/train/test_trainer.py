@@ -265,3 +265,24 @@ def test_compile_trains_the_same_policy(tmp_path, monkeypatch):
     torch.testing.assert_close([b[s] for s in sorted(b)], [a[s] for s in sorted(a)])
     for (k, v), (_, w) in zip(plain.policy.state_dict().items(), fast.policy.state_dict().items()):
         torch.testing.assert_close(w, v, msg=k)
+
+
+class _CheckingPolicy(FakePolicy):
+    """Checks its batch like the real policies: eagerly only (skipped while compile traces)."""
+
+    def compute_loss(self, batch):
+        if not torch.compiler.is_compiling() and bool(torch.isnan(batch["obs"]).any()):
+            raise ValueError("policy check: NaN in batch key 'obs'")
+        return super().compute_loss(batch)
+
+
+def test_compiled_nonfinite_loss_reruns_the_policy_checks(tmp_path, monkeypatch):
+    """The compiled graph skips the policy's data checks; a non-finite loss re-runs the batch
+    eagerly so the policy's own error (not only "loss is nan") reaches the user."""
+    real_compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda m, **kw: real_compile(m, backend="eager", **kw))
+    torch._dynamo.reset()
+    torch.manual_seed(0)
+    policy = _CheckingPolicy(FakeConfig())
+    with pytest.raises(ValueError, match="policy check: NaN in batch key 'obs'"):
+        train(policy, FakeDataset(n=16, nan_at=0), _cfg(steps=2, compile=True), tmp_path / "r")

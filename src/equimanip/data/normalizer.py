@@ -192,7 +192,9 @@ class Normalizer(nn.Module):
     def normalize(self, key: str, x: Tensor) -> Tensor:
         """``(..., D)`` raw -> normalized (float). NaN in ``x`` raises ValueError naming ``key``."""
         off, sc = self._stats(key, x)
-        if torch.isnan(x).any():
+        # data-dependent checks are skipped while torch.compile traces (each would split the
+        # graph); the trainer re-runs a batch whose loss is not finite eagerly, where they run
+        if not torch.compiler.is_compiling() and torch.isnan(x).any():
             raise ValueError(f"NaN in batch key {key!r}")
         return (x.to(off.dtype) - off) / sc
 
@@ -219,7 +221,7 @@ class Normalizer(nn.Module):
 
     def _stats(self, key: str, x: Tensor | None) -> tuple[Tensor, Tensor]:
         self._layout(key)
-        if not bool(getattr(self, _buf(key, "fitted"))):
+        if not torch.compiler.is_compiling() and not bool(getattr(self, _buf(key, "fitted"))):
             raise ValueError(
                 f"normalizer statistic for key {key!r} is missing: call "
                 "policy.fit_normalizer(dataset) or policy.set_normalizer_stats(stats) first"

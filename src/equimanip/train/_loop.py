@@ -428,6 +428,9 @@ def _train(
             batch = _to_device(next(batch_iter), device)
             loss, metrics = model(batch)
             if not bool(torch.isfinite(loss)):
+                if cfg.compile:  # the compiled graph skips the policy's data checks: run them
+                    with torch.no_grad():
+                        policy.compute_loss(batch)
                 keys = _nonfinite_keys(batch)
                 where = f"; non-finite values in batch keys {keys}" if keys else ""
                 raise ValueError(f"loss is {float(loss.detach())} at step {step + 1}{where}")

@@ -118,6 +118,8 @@ def check_point_cloud(points: Tensor, k: int, name: str = "point_cloud") -> tupl
     check_finite(points, name)
     centroid = points.mean(dim=1)  # (b, 3)
     spread = (points - centroid[:, None]).norm(dim=-1).mean(dim=1)  # (b,)
+    if torch.compiler.is_compiling():  # as check_finite: no data-dependent branch in the graph
+        return centroid, spread
     floor = torch.clamp_min(_REL_DEGENERATE * centroid.norm(dim=-1), _ABS_DEGENERATE)
     bad = spread <= floor
     if bool(bad.any()):
@@ -249,7 +251,7 @@ class SIM3Encoder(nn.Module):
                 f"SIM3Encoder(context={self.context}) needs positions + directions of "
                 f"(b={b}, m, 3) with {self.context} vectors in all; got shapes {shapes}"
             )
-        if not self.fitted:
+        if not torch.compiler.is_compiling() and not self.fitted:
             raise ValueError(
                 "normalizer statistic for key 'point_cloud' (SIM3Encoder.ref_size) "
                 "is missing: call policy.fit_normalizer(dataset) (or the encoder's "

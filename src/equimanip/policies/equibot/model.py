@@ -226,7 +226,7 @@ class EquiBotPolicy(Policy):
         check_finite(g, "gravity")
         g = g[:, -1:].to(dtype)
         norm = g.norm(dim=-1, keepdim=True)
-        if bool((norm < 1e-6).any()):
+        if not torch.compiler.is_compiling() and bool((norm < 1e-6).any()):
             raise ValueError(
                 f"observation 'gravity' has a zero vector (norm {float(norm.min()):.3g}): "
                 "it must be the direction of gravity"
