@@ -286,3 +286,26 @@ def test_compiled_nonfinite_loss_reruns_the_policy_checks(tmp_path, monkeypatch)
     policy = _CheckingPolicy(FakeConfig())
     with pytest.raises(ValueError, match="policy check: NaN in batch key 'obs'"):
         train(policy, FakeDataset(n=16, nan_at=0), _cfg(steps=2, compile=True), tmp_path / "r")
+
+
+class _UnfittedPolicy(FakePolicy):
+    """A check that leaves the loss finite (as an unfitted normalizer does): skipped while
+    compile traces, so only an eager run of the first batch can raise it."""
+
+    def compute_loss(self, batch):
+        if not torch.compiler.is_compiling():
+            raise ValueError("policy check: normalizer not fitted")
+        return super().compute_loss(batch)
+
+
+def test_compiled_first_batch_runs_the_policy_checks(tmp_path, monkeypatch):
+    real_compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda m, **kw: real_compile(m, backend="eager", **kw))
+    torch._dynamo.reset()
+    with pytest.raises(ValueError, match="policy check: normalizer not fitted"):
+        train(
+            _UnfittedPolicy(FakeConfig()),
+            FakeDataset(n=16),
+            _cfg(steps=2, compile=True),
+            tmp_path / "r",
+        )

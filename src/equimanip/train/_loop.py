@@ -417,6 +417,7 @@ def _train(
             keep=cfg.keep_checkpoints,
         )
 
+    checked_eagerly = False
     try:
         while True:
             if max_steps is not None and step >= max_steps:
@@ -426,6 +427,15 @@ def _train(
                 if stop:
                     break
             batch = _to_device(next(batch_iter), device)
+            if cfg.compile and not checked_eagerly:
+                # the compiled graph skips the policy's data checks (an unfitted normalizer
+                # would train silently on wrong statistics): run them once on the first batch,
+                # with the RNG put back after, so the run draws the same noise as an uncompiled one
+                snap = _rng_snapshot(device)
+                with torch.no_grad():
+                    policy.compute_loss(batch)
+                _restore_rng(snap, device)
+                checked_eagerly = True
             loss, metrics = model(batch)
             if not bool(torch.isfinite(loss)):
                 if cfg.compile:  # the compiled graph skips the policy's data checks: run them
