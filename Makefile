@@ -16,8 +16,8 @@ EPISODES ?= 100
 HARD_TASK ?= open_drawer
 # the CPU training recipe every repro run uses (README "Measured"); the learning rate per
 # policy (EquiBot's vector-neuron U-Net trains best at 1e-3, dp3's at 3e-4). EquiBot trains
-# through torch.compile: its first step compiles (5.5 min of the 30 with an empty inductor
-# cache, ~1 min with a warm one), the steps after it run ~1.6x faster (README "Measured")
+# through torch.compile: its first step compiles (5.5-8.5 min of the 30 with an empty inductor
+# cache, ~40 s with a warm one), the steps after it run 1.1-1.6x faster (docs/equibot.md)
 RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
 DP3_FLAGS := --lr 3e-4
 EQUIBOT_FLAGS := --lr 1e-3 --compile
