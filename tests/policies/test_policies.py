@@ -57,7 +57,8 @@ def test_builds_and_takes_a_training_step(name, store):
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
     loss, metrics = policy.compute_loss(batch)
     assert loss.ndim == 0 and torch.isfinite(loss)
-    assert all(isinstance(v, float) for v in metrics.values())
+    # metrics stay tensors (a float() would sync each step and split a compiled graph)
+    assert all(v.ndim == 0 and not v.requires_grad for v in metrics.values())
     loss.backward()
     opt.step()
     changed = [
@@ -211,3 +212,15 @@ def test_chunked_controller(name, store):
     )
     with pytest.raises(ValueError, match=f"lacks key '{c.obs_keys[0]}'"):
         ctrl.act({})
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_loss_traces_without_graph_breaks(name, store):
+    """``--compile`` traces the loss as one graph: the data checks skip while tracing (the
+    trainer runs them eagerly) and no metric is turned into a float inside it."""
+    policy = tiny_policy(name, store)
+    batch = batch_for(policy, store)
+    torch._dynamo.reset()
+    explained = torch._dynamo.explain(policy.compute_loss)(batch)
+    reasons = [r.reason.splitlines()[0] for r in explained.break_reasons]
+    assert (explained.graph_count, reasons) == (1, [])

@@ -147,8 +147,11 @@ class Policy(nn.Module):
         self.normalizer = Normalizer(self.normalizer_layouts())
 
     # ---------------------------------------------------------------- to implement
-    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        """Training loss of a batch (raw units; see module docstring) -> (loss (), metrics)."""
+    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        """Training loss of a batch (raw units; see module docstring) -> (loss (), metrics).
+
+        Metrics are detached 0-dim tensors: the trainer turns them into floats only when it logs
+        (a ``float()`` here would sync every step and split a compiled graph)."""
         raise NotImplementedError
 
     def predict_action(
@@ -161,7 +164,7 @@ class Policy(nn.Module):
     def reset(self) -> None:
         """Clear any per-episode state (none by default)."""
 
-    def forward(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    def forward(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """``forward`` is :meth:`compute_loss`, so that ``DistributedDataParallel(policy)(batch)``
         synchronizes gradients (DDP hooks run only through ``forward``)."""
         return self.compute_loss(batch)

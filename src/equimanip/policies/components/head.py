@@ -26,12 +26,12 @@ class DiffusionHead(nn.Module):
         self.unet = ConditionalUnet1D(action_dim, cond_dim, unet)
         self.sampler = DiffusionSampler(scheduler)
 
-    def loss(self, action: Tensor, cond: Tensor) -> tuple[Tensor, dict[str, float]]:
+    def loss(self, action: Tensor, cond: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Normalized action (b, h, a), cond (b, d) -> (MSE loss, metrics)."""
         noisy, target, t = self.sampler.noise(action)
         pred = self.unet(noisy, t, cond)
         loss = F.mse_loss(pred, target)
-        return loss, {"loss": float(loss.detach())}
+        return loss, {"loss": loss.detach()}
 
     def sample(
         self,

@@ -40,7 +40,7 @@ class DPPolicy(Policy):
             config.action_dim, self.encoder.out_dim, config.unet, config.scheduler
         )
 
-    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         obs = self.prepare_obs(batch)
         action = self.prepare_action(batch)  # (b, h, 10) normalized
         cond = self.encoder(obs)  # (b, t * c)

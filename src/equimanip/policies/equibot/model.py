@@ -297,14 +297,14 @@ class EquiBotPolicy(Policy):
         return self.denoise(x, timesteps, cnd["cond"], cnd["cond_vec"])
 
     # ---------------------------------------------------------------- policy API
-    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         a = self.prepare_action_raw(batch)
         cnd = self.condition(batch)
         x0 = self._canonical_action(a, cnd)
         noisy, target, t = self.sampler.noise(x0)
         pred = self.denoise(noisy, t, cnd["cond"], cnd["cond_vec"])
         loss = F.mse_loss(pred, target)
-        return loss, {"loss": float(loss.detach())}
+        return loss, {"loss": loss.detach()}
 
     @torch.no_grad()
     def predict_action(
