@@ -137,6 +137,15 @@ def _restore_rng(snap: dict[str, Any], device: torch.device) -> None:
     np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
 
 
+def _run_policy_checks(policy: nn.Module, batch: Any, device: torch.device) -> None:
+    """Run ``policy.compute_loss(batch)`` eagerly for its data checks, which the compiled graph
+    skips (they would split it); the RNG is put back after, so training draws the same noise."""
+    snap = _rng_snapshot(device)
+    with torch.no_grad():
+        policy.compute_loss(batch)
+    _restore_rng(snap, device)
+
+
 def _gather(obj: Any, info: DistInfo) -> list[Any]:
     if not info.distributed:
         return [obj]
@@ -428,19 +437,13 @@ def _train(
                     break
             batch = _to_device(next(batch_iter), device)
             if cfg.compile and not checked_eagerly:
-                # the compiled graph skips the policy's data checks (an unfitted normalizer
-                # would train silently on wrong statistics): run them once on the first batch,
-                # with the RNG put back after, so the run draws the same noise as an uncompiled one
-                snap = _rng_snapshot(device)
-                with torch.no_grad():
-                    policy.compute_loss(batch)
-                _restore_rng(snap, device)
+                # an unfitted normalizer gives a finite loss: only an eager run catches it
+                _run_policy_checks(policy, batch, device)
                 checked_eagerly = True
             loss, metrics = model(batch)
             if not bool(torch.isfinite(loss)):
-                if cfg.compile:  # the compiled graph skips the policy's data checks: run them
-                    with torch.no_grad():
-                        policy.compute_loss(batch)
+                if cfg.compile:  # the policy's own error names the cause better than this one
+                    _run_policy_checks(policy, batch, device)
                 keys = _nonfinite_keys(batch)
                 where = f"; non-finite values in batch keys {keys}" if keys else ""
                 raise ValueError(f"loss is {float(loss.detach())} at step {step + 1}{where}")
