@@ -10,7 +10,7 @@ from equimanip.nn import (
     default_s2_resolution,
     s2_activation_equivariance_error,
 )
-from equimanip.testing import SH, assert_equivariant
+from equimanip.testing import SH, assert_equivariant, equivariance_error
 
 
 def test_norm_gate_exact():
@@ -36,7 +36,19 @@ def test_coarse_grid_fails_and_default_meets_1e3():
         assert_equivariant(coarse, (x,), SH(3), SH(3), group="so3", tol="grid", n_elements=5)
     _, worst = s2_activation_equivariance_error(3, n_rotations=10, batch=8)
     assert worst <= 1e-3, worst
-    assert default_s2_resolution(3) == (20, 40)
+    assert default_s2_resolution(3) == (29, 58)
+
+
+@pytest.mark.parametrize("cls", [S2Activation, SeparableS2Activation])
+@pytest.mark.parametrize("lmax", [1, 3, 6])
+def test_default_grid_meets_1e3_on_max_abs_ratio(cls, lmax):
+    # the max-abs ratio is the stricter metric: the earlier 20 x 40 default at lmax 3 passed the
+    # Frobenius ratio (3.4e-4) and failed this one (1.1-1.5e-3)
+    x = torch.randn(32, (lmax + 1) ** 2, 8, dtype=torch.float64)
+    rep = assert_equivariant(
+        cls(lmax, 8), (x,), SH(lmax), SH(lmax), group="so3", tol="grid", n_elements=8
+    )
+    assert rep.worst_max(torch.float64) <= 1e-3
 
 
 def test_s2_activation_values():
@@ -56,3 +68,20 @@ def test_bad_input():
         S2Activation(3, 8)(torch.randn(16, 4))
     with pytest.raises(ValueError, match="NaN"):
         SeparableS2Activation(1, 2)(torch.full((4, 2), float("nan")))
+
+
+def test_earlier_20x40_grid_fails_on_max_abs_only():
+    # the earlier lmax-3 default passed the Frobenius ratio and failed the max-abs one
+    x = torch.randn(64, 16, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    old = equivariance_error(
+        SeparableS2Activation(3, 16, resolution=(20, 40)),
+        (x,),
+        SH(3),
+        SH(3),
+        group="so3",
+        tol="grid",
+        n_elements=20,
+        dtypes=(torch.float64,),
+    )
+    assert old.worst(torch.float64) < 1e-3 < old.worst_max(torch.float64)
+    assert not old.ok

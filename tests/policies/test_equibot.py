@@ -353,7 +353,7 @@ def test_predict_action_with_point_colours_is_sim3_equivariant_float32():
     )
     gen = torch.Generator().manual_seed(7)
     other = pol.predict_action({**_obs(), "obs/point_rgb": rgb.flip(2)}, gen)
-    assert not torch.allclose(other, act(*args)), "the colours are ignored"
+    assert not torch.allclose(other.float(), act(*args)), "the colours are ignored"
 
 
 def test_noise_in_world_axes_breaks_the_same_seed_check(monkeypatch):
@@ -558,3 +558,57 @@ def test_compiled_loss_equals_eager():
     assert len(grads_c) == len(grads_e) > 0
     for gc, ge in zip(grads_c, grads_e):
         torch.testing.assert_close(gc, ge, rtol=1e-4, atol=1e-6)
+
+
+# ---------------------------------------------------------------- far from the origin (float32)
+FAR = dict(translation_range=1e3, scale_range=(0.01, 100.0))
+
+
+@pytest.mark.parametrize("options", [{}, {"encoder_context": True, "encoder_keypoints": 3}])
+def test_float32_policy_exact_with_the_scene_1e3_m_away_and_scaled(options):
+    """float64 observations, float32 network: centring happens in float64 first, so the chunk
+    is within 1e-5 relative and 0.1 mm (original scene) for |t| ~ 1e3 m and s in [0.01, 100]
+    (casting world coordinates to float32 first gave 2.9e-5-1.3e-4 and 5-15 mm)."""
+    from equimanip.policies.equivariance import policy_equivariance_error
+
+    pol = _fitted(_tiny(**options)).float()
+    for scale_range in ((0.01, 0.01), (100.0, 100.0), FAR["scale_range"]):
+        rep = policy_equivariance_error(
+            pol, _obs(), group="sim3", n_elements=3, translation_range=1e3, scale_range=scale_range
+        )
+        assert rep.ok(tol=1e-5, position_tol_m=1e-4), (scale_range, rep)
+
+
+def test_float64_observations_give_float64_actions_and_float32_stay_float32():
+    pol = _fitted().float()
+    gen = torch.Generator().manual_seed(0)
+    assert pol.predict_action(_obs(), gen).dtype == torch.float64
+    obs32 = {k: v.float() for k, v in _obs().items()}
+    assert pol.predict_action(obs32, gen).dtype == torch.float32
+
+
+def test_small_cloud_far_away_is_not_degenerate_in_float64_but_named_in_float32():
+    pol = _fitted().float()
+    obs = _obs()
+    pc = obs["obs/point_cloud"]
+    tiny_far = (pc - pc.mean(2, keepdim=True)) * 1e-3 + 1e3  # a 0.2 mm cloud 1.7 km away
+    agent = obs["obs/agent_pos"].clone()
+    agent[..., :3] = agent[..., :3] * 1e-3 + 1e3
+    far = {**obs, "obs/point_cloud": tiny_far, "obs/agent_pos": agent}
+    assert torch.isfinite(pol.predict_action(far)).all()  # valid: float64 resolves it
+    with pytest.raises(ValueError, match=r"degenerate.*float32.*rounding noise"):
+        pol.predict_action({k: v.float() for k, v in far.items()})
+
+
+def test_fit_normalizer_names_wrong_widths():
+    pol = make_policy(_tiny())
+    data = _batch(b=4, seed=99)
+    good = {
+        "point_cloud": data["obs/point_cloud"].flatten(0, 1),
+        "agent_pos": data["obs/agent_pos"].flatten(0, 1),
+        "action": data["action"][:, :T].flatten(0, 1),
+    }
+    with pytest.raises(ValueError, match=r"'agent_pos' of width 13.*\(8, 12\)"):
+        pol.fit_normalizer({**good, "agent_pos": good["agent_pos"][:, :12]})
+    with pytest.raises(ValueError, match=r"'action' of width 10.*\(8, 7\)"):
+        pol.fit_normalizer({**good, "action": good["action"][:, :7]})

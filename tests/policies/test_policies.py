@@ -173,6 +173,32 @@ def test_nan_in_batch_names_the_key(name, store):
 
 
 @pytest.mark.parametrize("name", NAMES)
+def test_inputs_checked_at_the_door(name, store):
+    """float64 batches train and predict (a simulator's dtype; dp3 failed inside a matmul);
+    a wrong width, inf or an integer dtype is named by key before any layer runs."""
+    policy = tiny_policy(name, store)
+    batch = batch_for(policy, store)
+    f64 = {k: v.double() if v.is_floating_point() else v for k, v in batch.items()}
+    loss, _ = policy.compute_loss(f64)
+    assert torch.isfinite(loss)
+    obs = {k: v for k, v in f64.items() if k.startswith("obs/")}
+    action = policy.predict_action(obs, torch.Generator().manual_seed(0))
+    assert torch.isfinite(action).all() and action.shape[-1] == 10
+    for key, width in (("obs/agent_pos", 12), ("action", 7)):
+        bad = {**batch, key: batch[key][..., :width]}
+        with pytest.raises(ValueError, match=key.removeprefix("obs/")):
+            policy.compute_loss(bad)
+    pc = batch.get("obs/point_cloud")
+    if pc is not None:
+        bad = pc.clone()
+        bad.view(-1)[3] = float("inf")
+        with pytest.raises(ValueError, match="inf in batch key 'point_cloud'"):
+            policy.compute_loss({**batch, "obs/point_cloud": bad})
+    with pytest.raises(ValueError, match="agent_pos"):
+        policy.compute_loss({**batch, "obs/agent_pos": batch["obs/agent_pos"].long()})
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_missing_key_and_missing_statistics(name, store):
     policy = make_policy(config_class(name).tiny())
     batch = batch_for(policy, store)

@@ -14,11 +14,13 @@ from ._linear import _check_pos_int, check_sh_features
 def default_s2_resolution(lmax: int) -> tuple[int, int]:
     """Default Gauss-Legendre grid ``(n_beta, n_alpha)`` of ``S2Activation`` for ``lmax``.
 
-    Chosen from the measured equivariance error (docs/s2_activation.md): ``(6 lmax + 2,
-    12 lmax + 4)``, i.e. 20 x 40 at lmax 3, which keeps the worst float64 relative error of a
-    SiLU below 1e-3 for unit-variance coefficients at every lmax <= 6.
+    Chosen from the measured equivariance error (docs/s2_activation.md): ``(9 lmax + 2,
+    18 lmax + 4)``, i.e. 29 x 58 at lmax 3, which keeps both the Frobenius ratio and the max-abs
+    ratio of a SiLU (plain and separable) below 4e-4 for unit-variance coefficients at every
+    lmax <= 6, within the "grid" tolerance (1e-3) with a 2.5x margin. The earlier 20 x 40 met
+    1e-3 on the Frobenius ratio only (max-abs 1.1-1.5e-3) at 0.55x the cost.
     """
-    return 6 * lmax + 2, 12 * lmax + 4
+    return 9 * lmax + 2, 18 * lmax + 4
 
 
 def s2_activation_equivariance_error(

@@ -167,7 +167,10 @@ class GraphAttentionBlock(nn.Module):
             idx, _ = knn(xyz_dst, xyz_src, self.k)  # (b, q, k)
         elif tuple(idx.shape) != (b, q, self.k):
             raise ValueError(f"idx must have shape {(b, q, self.k)}, got {tuple(idx.shape)}")
-        edge_vec = gather_points(xyz_src, idx) - xyz_dst.unsqueeze(2)  # (b, q, k, 3) dst -> src
+        # the difference in the coordinates' dtype (float64 coordinates far from the origin stay
+        # exact), then the features' dtype for everything built on it
+        edge_vec = gather_points(xyz_src, idx) - xyz_dst.unsqueeze(2).to(xyz_src.dtype)
+        edge_vec = edge_vec.to(feat_src.dtype)  # (b, q, k, 3) dst -> src
         edge_feat = self.rbf(edge_vec.norm(dim=-1)).to(feat_src.dtype)  # (b, q, k, n_rbf)
         frame = edge_frame(self.lmax, edge_vec)  # one Wigner-D per edge, shared by both convs
 

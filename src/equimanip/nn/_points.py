@@ -3,8 +3,9 @@
 All functions are batched over a leading `b` and work on any float dtype and device.
 Shape letters: `b` batch, `n` source points, `q` query points, `k` neighbours, `m` samples.
 Coordinates may be in any frame, as long as queries and sources share it; every result depends
-only on pairwise Euclidean distances, so it is invariant (indices) or equivariant (gathered
-values) under rigid motions of that frame, up to exact distance ties.
+only on pairwise Euclidean distances, each computed from a coordinate difference (never from
+‖p‖² − 2 q·p, which cancels far from the origin), so it is invariant (indices) or equivariant
+(gathered values) under rigid motions of that frame, up to exact distance ties, in float32 too.
 """
 
 from __future__ import annotations
@@ -83,15 +84,20 @@ def farthest_point_sampling(
 def knn(query: Tensor, source: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """k nearest source points of every query point (Euclidean), nearest first.
 
-    Candidates are ranked on squared distances from a matrix product in chunks of queries (bounded
-    memory); the returned distances are recomputed exactly from coordinate differences.
+    Distances are computed from coordinate differences (`torch.cdist` without its matrix-product
+    shortcut), in chunks of queries (bounded memory). The shortcut ranks by ‖p‖² − 2 q·p, which
+    cancels in float32 once the cloud sits far from the origin (after a 1e3 m translation it
+    changed 80-100% of the neighbour sets); a difference of two nearby floats is exact, so the
+    ranking here depends only on the cloud's own geometry, wherever it is.
 
     Args:
-        query: (b, q, 3) query points; source: (b, n, 3) source points, same frame.
+        query: (b, q, 3) query points; source: (b, n, 3) source points, same frame; both any
+            float dtype (the higher of the two is used: float64 coordinates stay float64).
         k: neighbours per query, 1 <= k <= n.
 
     Returns:
-        idx (b, q, k) int64 into n, dist (b, q, k) L2 distances (ascending).
+        idx (b, q, k) int64 into n, dist (b, q, k) L2 distances (ascending; ties to the lower
+        index), in the coordinates' dtype.
     """
     _check_xyz("query", query)
     _check_xyz("source", source)
@@ -103,19 +109,19 @@ def knn(query: Tensor, source: Tensor, k: int) -> tuple[Tensor, Tensor]:
     n = source.shape[1]
     if not isinstance(k, int) or isinstance(k, bool) or k < 1 or k > n:
         raise ValueError(f"k must be an int with 1 <= k <= n (source points); got k={k!r}, n={n}")
-    source = source.to(query.dtype)
+    dtype = torch.promote_types(query.dtype, source.dtype)
+    query, source = query.to(dtype), source.to(dtype)
     chunk = max(1, _KNN_CHUNK_ELEMENTS // max(1, b * n))
-    sq_src = source.square().sum(-1).unsqueeze(1)  # (b, 1, n)
     parts = []
     for s in range(0, q, chunk):
-        qc = query[:, s : s + chunk]  # (b, qc, 3)
-        # ||q||^2 is constant per row: rank by ||p||^2 - 2 q.p
-        score = torch.baddbmm(sq_src, qc, source.transpose(1, 2), alpha=-2.0)  # (b, qc, n)
-        parts.append(score.topk(k, dim=-1, largest=False, sorted=True).indices)
+        d = torch.cdist(
+            query[:, s : s + chunk], source, compute_mode="donot_use_mm_for_euclid_dist"
+        )  # (b, qc, n) from differences
+        parts.append(d.topk(k, dim=-1, largest=False, sorted=True).indices)
     idx = torch.cat(parts, dim=1)  # (b, q, k)
     nbr = gather_points(source, idx)  # (b, q, k, 3)
-    dist = (nbr - query.unsqueeze(2)).square().sum(-1).sqrt()
-    dist, order = dist.sort(dim=-1, stable=True)  # exact order (the mm ranking can swap near-ties)
+    dist = (nbr - query.unsqueeze(2)).square().sum(-1).sqrt()  # differentiable in the points
+    dist, order = dist.sort(dim=-1, stable=True)  # topk does not promise the order of ties
     idx = idx.gather(-1, order)
     return idx, dist
 

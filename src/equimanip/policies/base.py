@@ -128,6 +128,7 @@ class Policy(nn.Module):
 
     Class attributes:
         config_class: the config dataclass.
+        equivariance_group: None, or the group the action is exactly equivariant to.
         dataset_kind: ``"sequence"`` (action chunks, :class:`SequenceDataset`) or
             ``"keyframe"`` (:class:`KeyframeDataset`); the trainer builds the dataset from it
             and from the config's window (``n_obs_steps``, ``horizon``, ``obs_keys``).
@@ -135,6 +136,9 @@ class Policy(nn.Module):
 
     config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
     dataset_kind: ClassVar[str] = "sequence"
+    # the group whose motions of the scene the policy's action follows exactly ("se3", "sim3");
+    # `equimanip check` measures every family that declares one end to end
+    equivariance_group: ClassVar[str | None] = None
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
@@ -258,9 +262,16 @@ class Policy(nn.Module):
                     f"observation {k!r} must be (b, n_obs_steps={self.config.n_obs_steps}, ...);"
                     f" got shape {tuple(x.shape)}"
                 )
+            if not x.is_floating_point() and k != "wrist_rgb":  # images may be uint8
+                raise ValueError(
+                    f"observation {k!r} must be a float tensor (world frame, metres); "
+                    f"got dtype {x.dtype}"
+                )
             if k == "point_cloud":
                 x = x[..., : self.config.point_dim]
-            out[k] = self.normalizer.normalize(k, x)
+            # normalized in the statistics' dtype, then the network's: float64 observations
+            # (a simulator's, a robot's) are accepted, not passed on to a float32 matmul
+            out[k] = self.normalizer.normalize(k, x).to(self.param_dtype)
         return out
 
     def prepare_action(self, batch: Mapping[str, Tensor]) -> Tensor:
@@ -274,11 +285,18 @@ class Policy(nn.Module):
                 f"batch['action'] must be (b, horizon={c.horizon}, {c.action_dim}); "
                 f"got {tuple(a.shape)}"
             )
-        return self.normalizer.normalize("action", a)
+        return self.normalizer.normalize("action", a).to(self.param_dtype)
 
     @property
     def device(self) -> torch.device:
         return next(self.buffers()).device
+
+    @property
+    def param_dtype(self) -> torch.dtype:
+        """The dtype of the network's parameters (observations are cast to it after their
+        normalization)."""
+        p = next(self.parameters(), None)
+        return torch.get_default_dtype() if p is None else p.dtype
 
     def extra_repr(self) -> str:
         n = sum(p.numel() for p in self.parameters())

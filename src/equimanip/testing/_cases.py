@@ -63,13 +63,37 @@ def _register_sh_layers():
             p.data.normal_(generator=gen)
         return layer, (_randn(gen, 8, M, C), _randn(gen, 8, 16)), (SH(LMAX), Invariant()), SH(LMAX)
 
-    @layer_case("nn.EFiLM", "so3")
-    def _efilm(gen):
-        layer = enn.EFiLM(LMAX, C, cond_dim=16, cond_lmax=2, cond_channels=4).double()
+    @layer_case("nn.DegreeScaleFiLM", "so3")
+    def _dsfilm(gen):
+        layer = enn.DegreeScaleFiLM(LMAX, C, cond_dim=16, cond_lmax=2, cond_channels=4).double()
         for p in layer.parameters():
             p.data.normal_(generator=gen)
         inputs = (_randn(gen, 8, M, C), _randn(gen, 8, 16), _randn(gen, 8, 9, 4))
         return layer, inputs, (SH(LMAX), Invariant(), SH(2)), SH(LMAX)
+
+    @layer_case("nn.EFiLM (eq. 13)", "so3")
+    def _efilm(gen):
+        layer = enn.EFiLM(LMAX, C, cond_lmax=LMAX, cond_channels=8, cond_dim=16).double()
+        inputs = (_randn(gen, 8, M, C), _randn(gen, 8, M, 8), _randn(gen, 8, 16))
+        return layer, inputs, (SH(LMAX), SH(LMAX), Invariant()), SH(LMAX)
+
+    @layer_case("nn.SHTemporalConv1d (stride 2)", "so3")
+    def _tdown(gen):
+        layer = enn.SHTemporalConv1d(LMAX, C, C, kernel_size=3, stride=2).double()
+        return layer, (_randn(gen, 4, 16, M, C),), (SH(LMAX),), (SH(LMAX),)
+
+    @layer_case("nn.SHTemporalConvTranspose1d", "so3")
+    def _tup(gen):
+        layer = enn.SHTemporalConvTranspose1d(LMAX, C, C, kernel_size=4, stride=2).double()
+        return layer, (_randn(gen, 4, 8, M, C),), (SH(LMAX),), (SH(LMAX),)
+
+    @layer_case("nn.FeatureEnhancement", "so3")
+    def _fem(gen):
+        layer = enn.FeatureEnhancement(LMAX, C, image_dim=128).double()
+        for p in layer.parameters():  # leave the identity initialisation
+            p.data.normal_(generator=gen)
+        inputs = (_randn(gen, 64, M, C), _randn(gen, 64, 128))
+        return layer, inputs, (SH(LMAX), Invariant()), (SH(LMAX),)
 
     @layer_case("nn.SHTemporalConv1d", "so3")
     def _tconv(gen):
@@ -120,6 +144,38 @@ def _register_sh_layers():
         return layer, inputs, (Point(), SH(LMAX), Point(), SH(LMAX)), (SH(LMAX),)
 
 
+# ------------------------------------------------ far from the origin: float64 points, 1e3 m
+# (float32 features; no float32 coordinate can hold a cloud 1 km away better than ~6e-5 m)
+FAR = dict(translation_range=1e3, point_dtype=f64)
+
+
+def _register_far_cases():
+    from .. import nn as enn
+
+    @layer_case("nn.SHMaxPool @1e3 m", "se3", **FAR)
+    def _maxpool_far(gen):
+        layer = enn.SHMaxPool(LMAX, k=16)
+        inputs = (_randn(gen, 2, 512, 3), _randn(gen, 2, 512, M, C), _randn(gen, 2, 128, 3))
+        return layer, inputs, (Point(), SH(LMAX), Point()), (SH(LMAX),)
+
+    @layer_case("nn.SHUpsample @1e3 m", "se3", **FAR)
+    def _upsample_far(gen):
+        layer = enn.SHUpsample(LMAX, k=3)
+        inputs = (_randn(gen, 2, 128, 3), _randn(gen, 2, 128, M, C), _randn(gen, 2, 512, 3))
+        return layer, inputs, (Point(), SH(LMAX), Point()), (SH(LMAX),)
+
+    @layer_case("nn.GraphAttentionBlock @1e3 m", "se3", "grid", **FAR)
+    def _attention_far(gen):
+        layer = enn.GraphAttentionBlock(LMAX, 2, C, k=16, r_max=2.0).double()
+        inputs = (
+            _randn(gen, 1, 256, 3),
+            _randn(gen, 1, 256, M, C),
+            _randn(gen, 1, 64, 3),
+            _randn(gen, 1, 64, M, C),
+        )
+        return layer, inputs, (Point(), SH(LMAX), Point(), SH(LMAX)), (SH(LMAX),)
+
+
 # ---------------------------------------------------------------- vector neurons (c, 3)
 def _register_vn_layers():
     from .. import nn as enn
@@ -153,4 +209,5 @@ def _register_vn_layers():
 
 
 _register_sh_layers()
+_register_far_cases()
 _register_vn_layers()

@@ -1,8 +1,11 @@
 """`equimanip check`: build every registered layer at default sizes and measure its equivariance.
 
-A case is registered with `@layer_case(name, group, tol)` on a builder returning
-`(fn, inputs, in_types, out_types)` built in float64; the table reports the worst relative error
-over `--elements` random group elements in float64 and float32.
+A case is registered with `@layer_case(name, group, tol, **options)` on a builder returning
+`(fn, inputs, in_types, out_types)` built in float64; the table reports the worst relative errors
+(Frobenius ratio and max-abs ratio, both held to the tolerance) over `--elements` random group
+elements in float64 and float32. `options` go to `equivariance_error` (e.g. `translation_range=1e3,
+point_dtype=torch.float64` for a scene 1 km from the origin). Higher layers add rows of their own
+(whole policies) through `main(args, extra_rows=...)`: this module imports nothing above testing.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ import json
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -27,14 +30,17 @@ class LayerCase:
     group: str
     tol: str
     build: Builder
+    options: dict = field(default_factory=dict)
 
 
 CASES: list[LayerCase] = []
 
 
-def layer_case(name: str, group: str, tol: str = "exact") -> Callable[[Builder], Builder]:
+def layer_case(
+    name: str, group: str, tol: str = "exact", **options
+) -> Callable[[Builder], Builder]:
     def deco(build: Builder) -> Builder:
-        CASES.append(LayerCase(name, group, tol, build))
+        CASES.append(LayerCase(name, group, tol, build, dict(options)))
         return build
 
     return deco
@@ -60,6 +66,7 @@ def run_cases(elements: int = 20, seed: int = 0, only: str | None = None) -> lis
             n_elements=elements,
             tol=case.tol,
             seed=seed,
+            **case.options,
         )
         rows.append(
             {
@@ -67,6 +74,8 @@ def run_cases(elements: int = 20, seed: int = 0, only: str | None = None) -> lis
                 "group": case.group,
                 "err64": rep.worst(torch.float64),
                 "err32": rep.worst(torch.float32),
+                "max64": rep.worst_max(torch.float64),
+                "max32": rep.worst_max(torch.float32),
                 "tol64": tolerance(case.tol, torch.float64),
                 "tol32": tolerance(case.tol, torch.float32),
                 "ok": rep.ok,
@@ -93,30 +102,40 @@ class Args:
             raise ValueError(f"elements must be >= 1, got {self.elements}")
 
 
-def main(args: Args) -> int:
+def format_table(rows: list[dict]) -> str:
+    """The table `equimanip check` prints: per row, the Frobenius / max-abs ratios per dtype."""
+    w = max(len(r["layer"]) for r in rows)
+    lines = [
+        f"{'layer':<{w}}  group  {'float64 (fro / max-abs)':>23}  "
+        f"{'float32 (fro / max-abs)':>23}  result"
+    ]
+    for r in rows:
+        status = "pass" if r["ok"] else f"FAIL (tol {r['tol64']:.0e}/{r['tol32']:.0e})"
+        e64 = f"{r['err64']:.2e} / {r['max64']:.2e}"
+        e32 = f"{r['err32']:.2e} / {r['max32']:.2e}"
+        note = f"  {r['note']}" if r.get("note") else ""
+        lines.append(f"{r['layer']:<{w}}  {r['group']:<5}  {e64:>23}  {e32:>23}  {status}{note}")
+    return "\n".join(lines)
+
+
+def main(args: Args, extra_rows: Callable[[Args], list[dict]] | None = None) -> int:
+    """Print the table; exit 1 if any row is out of tolerance, 2 if none matches `only`.
+
+    extra_rows(args) -> rows with the keys of `run_cases`' rows (a higher layer's cases)."""
     rows = run_cases(args.elements, args.seed, args.only)
+    if extra_rows is not None:
+        rows += extra_rows(args)
     if not rows:
         print(f"no layer matches only={args.only!r}", file=sys.stderr)
         return 2
     if args.json:
-        print(
-            json.dumps(
-                [{k: r[k] for k in ("layer", "group", "err64", "err32", "ok")} for r in rows],
-                indent=1,
-            )
-        )
+        keys = ("layer", "group", "err64", "err32", "max64", "max32", "ok")
+        print(json.dumps([{k: r[k] for k in keys} for r in rows], indent=1))
     else:
-        w = max(len(r["layer"]) for r in rows)
-        print(f"{'layer':<{w}}  group  {'float64 err':>11}  {'float32 err':>11}  result")
-        for r in rows:
-            status = "pass" if r["ok"] else f"FAIL (tol {r['tol64']:.0e}/{r['tol32']:.0e})"
-            print(
-                f"{r['layer']:<{w}}  {r['group']:<5}  {r['err64']:>11.2e}  {r['err32']:>11.2e}  "
-                f"{status}"
-            )
+        print(format_table(rows))
         n_ok = sum(r["ok"] for r in rows)
         print(
-            f"\n{n_ok}/{len(rows)} layers within tolerance "
-            f"({args.elements} random group elements each)"
+            f"\n{n_ok}/{len(rows)} rows within tolerance "
+            f"({args.elements} random group elements per layer; whole policies fewer)"
         )
     return 0 if all(r["ok"] for r in rows) else 1

@@ -106,11 +106,14 @@ def canonicalize(
     x: Tensor, table: tuple[Component, ...], centroid: Tensor, scale: Tensor
 ) -> tuple[Tensor, Tensor]:
     """Raw world-frame ``x`` (b, ..., D) -> canonical vectors (b, ..., n_vec, 3) and scalars
-    (b, ..., n_scalar), with ``centroid`` (b, 3) and ``scale`` (b,)."""
+    (b, ..., n_scalar), with ``centroid`` (b, 3) and ``scale`` (b,); computed in the wider of
+    x's and the centroid's dtypes (float64 centroid: the subtraction stays exact far away)."""
     vec, sca = _split(table)
     lead = (x.shape[0],) + (1,) * (x.ndim - 2)
-    c = centroid.reshape(*lead, 3).to(x.dtype)
-    s = scale.reshape(*lead, 1).to(x.dtype)
+    dtype = torch.promote_types(x.dtype, centroid.dtype)  # a float64 centroid keeps float64
+    x = x.to(dtype)
+    c = centroid.reshape(*lead, 3).to(dtype)
+    s = scale.reshape(*lead, 1).to(dtype)
     out = []
     for comp in vec:
         v = x[..., list(comp.index)]
@@ -132,11 +135,14 @@ def decanonicalize(
     scale: Tensor,
 ) -> Tensor:
     """Inverse of :func:`canonicalize`: (b, ..., n_vec, 3), (b, ..., n_scalar) -> (b, ..., dim)
-    world frame (indices the table does not name are left zero)."""
+    world frame (indices the table does not name are left zero), in the wider of the vectors'
+    and the centroid's dtypes."""
     vec, sca = _split(table)
     lead = (vectors.shape[0],) + (1,) * (vectors.ndim - 3)
-    c = centroid.reshape(*lead, 3).to(vectors.dtype)
-    s = scale.reshape(*lead, 1).to(vectors.dtype)
+    dtype = torch.promote_types(vectors.dtype, centroid.dtype)  # world positions in float64
+    vectors, scalars = vectors.to(dtype), scalars.to(dtype)
+    c = centroid.reshape(*lead, 3).to(dtype)
+    s = scale.reshape(*lead, 1).to(dtype)
     out = vectors.new_zeros(*vectors.shape[:-2], dim)
     for j, comp in enumerate(vec):
         v = vectors[..., j, :]

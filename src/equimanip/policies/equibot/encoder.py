@@ -2,8 +2,8 @@
 
 ``SIM3Encoder(points (b, n, 3) world frame) -> EncoderOutput``:
 
-* ``centroid`` (b, 3): mean of the points (world frame)           g·c = s R c + t
-* ``scale`` (b,): mean distance to the centroid / ``ref_size``     g·scale = s · scale
+* ``centroid`` (b, 3) float64: mean of the points (world frame)   g·c = s R c + t
+* ``scale`` (b,) float64: mean distance to the centroid / ``ref_size``  g·scale = s · scale
 * ``equivariant`` (b, c + K, 3): vector latent (+ K keypoints)   g·Z = R Z
 * ``invariant`` (b, 3 (c + K)): invariant latent                   g·z = z
 
@@ -76,16 +76,18 @@ __all__ = [
 POOLINGS = ("mean", "max")
 GROUPS = ("sim3", "se3")
 
-# A cloud whose mean distance to its centroid is below this fraction of the centroid's distance
-# to the origin (or below 1e-9 m) is degenerate: its scale cannot be inverted.
-_REL_DEGENERATE = 1e-6
+# A cloud is degenerate when its mean distance to its centroid is at most the rounding noise of
+# its own coordinates (this many units in the last place of the largest coordinate, in the dtype
+# the caller gave), or below 1e-9 m: its scale cannot be inverted. Relative to the cloud's
+# precision, not to its distance from the origin: in float64 a 1 mm cloud 1 km away is fine.
+_ULPS_DEGENERATE = 16
 _ABS_DEGENERATE = 1e-9
 
 
 @dataclass
 class EncoderOutput:
-    centroid: Tensor  # (b, 3) world frame
-    scale: Tensor  # (b,) dimensionless (mean spread / ref_size)
+    centroid: Tensor  # (b, 3) world frame, float64
+    scale: Tensor  # (b,) dimensionless (mean spread / ref_size), float64
     equivariant: Tensor  # (b, c, 3) rotates with the scene
     invariant: Tensor  # (b, 3 c)
 
@@ -102,10 +104,13 @@ def check_finite(x: Tensor, key: str) -> None:
 
 
 def check_point_cloud(points: Tensor, k: int, name: str = "point_cloud") -> tuple[Tensor, Tensor]:
-    """Validate ``(b, n, 3)`` points; return their centroid ``(b, 3)`` and mean spread ``(b,)``.
+    """Validate ``(b, n, 3)`` points; return their centroid ``(b, 3)`` and mean spread ``(b,)``,
+    both computed and returned in float64 (world coordinates far from the origin keep their
+    precision; the network sees them only after centring).
 
     ValueError (naming ``name`` and the value) on a wrong shape, NaN/inf, fewer than ``k + 1``
-    points, or a degenerate cloud whose spread is zero (all points identical).
+    points, or a degenerate cloud whose spread is within the rounding noise of its coordinates
+    (all points identical, or a float32 cloud too small for its distance from the origin).
     """
     if not isinstance(points, Tensor) or points.ndim != 3 or points.shape[-1] != 3:
         shape = tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__
@@ -116,17 +121,28 @@ def check_point_cloud(points: Tensor, k: int, name: str = "point_cloud") -> tupl
     if n < k + 1:
         raise ValueError(f"{name} has n={n} points, fewer than k + 1 = {k + 1} (k={k} neighbours)")
     check_finite(points, name)
+    given = points.dtype
+    eps = torch.finfo(given).eps  # the precision the caller's coordinates carry
+    points = points.to(torch.float64)
     centroid = points.mean(dim=1)  # (b, 3)
     spread = (points - centroid[:, None]).norm(dim=-1).mean(dim=1)  # (b,)
     if torch.compiler.is_compiling():  # as check_finite: no data-dependent branch in the graph
         return centroid, spread
-    floor = torch.clamp_min(_REL_DEGENERATE * centroid.norm(dim=-1), _ABS_DEGENERATE)
+    noise = _ULPS_DEGENERATE * eps * points.abs().amax(dim=(1, 2))  # (b,)
+    floor = torch.clamp_min(noise, _ABS_DEGENERATE)
     bad = spread <= floor
     if bool(bad.any()):
         i = int(bad.nonzero()[0, 0])
+        hint = (
+            " (all points identical?)"
+            if float(spread[i]) <= _ABS_DEGENERATE
+            else f"; its {str(given).replace('torch.', '')} coordinates reach "
+            f"{float(points[i].abs().max()):.3g} m, so it is within their rounding noise "
+            "(pass float64 coordinates)"
+        )
         raise ValueError(
-            f"{name}[{i}] is degenerate: mean distance to its centroid is {float(spread[i]):.3g} "
-            "(all points identical?), so its scale cannot be normalised"
+            f"{name}[{i}] is degenerate: mean distance to its centroid is {float(spread[i]):.3g}"
+            f"{hint}, so its scale cannot be normalised"
         )
     return centroid, spread
 
@@ -257,13 +273,16 @@ class SIM3Encoder(nn.Module):
                 "is missing: call policy.fit_normalizer(dataset) (or the encoder's "
                 "fit_reference(points)) first"
             )
-        unit = self.normalising_spread(spread)
-        p = (points - centroid[:, None]) / unit[:, None, None]  # (b, n, 3)
+        # centre and scale in float64, then cast: the network's dtype only ever holds
+        # coordinates of unit spread around the origin, wherever the scene is
+        dtype = self.edge.weight.dtype
+        unit = self.normalising_spread(spread)[:, None, None]  # (b, 1, 1) float64
+        p = ((points.to(torch.float64) - centroid[:, None]) / unit).to(dtype)  # (b, n, 3)
         ctx = []  # the context in the same canonical units: (b, m, 3)
         if positions is not None:
-            ctx.append((positions.to(p.dtype) - centroid[:, None]) / unit[:, None, None])
+            ctx.append(((positions.to(torch.float64) - centroid[:, None]) / unit).to(dtype))
         if directions is not None:
-            ctx.append(directions.to(p.dtype))
+            ctx.append(directions.to(dtype))
         idx, _ = knn(p, p, self.k + 1)  # (b, n, k+1): the point itself first
         nbr = gather_points(p, idx[..., 1:])  # (b, n, k, 3)
         rel = nbr - p[:, :, None]  # neighbour - point

@@ -69,6 +69,7 @@ class EquiBotPolicy(Policy):
     """See the module docstring; ``predict_action`` returns (b, horizon, 10), world frame."""
 
     config_class = EquiBotConfig
+    equivariance_group = "sim3"
 
     def __init__(self, config: EquiBotConfig) -> None:
         super().__init__(config)
@@ -137,7 +138,18 @@ class EquiBotPolicy(Policy):
             x = store[k]
             x = x if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x[...]))
             arrays[k] = x.to(torch.float64)
+        for k, width in (("agent_pos", 13), ("action", self.config.action_dim)):
+            if arrays[k].ndim < 2 or arrays[k].shape[-1] != width:
+                raise ValueError(
+                    f"policy 'equibot' needs {k!r} of width {width} (frames, {width}); the "
+                    f"dataset's has shape {tuple(arrays[k].shape)}"
+                )
         pc = arrays["point_cloud"]
+        if pc.ndim < 3 or pc.shape[-1] < 3:
+            raise ValueError(
+                f"policy 'equibot' needs 'point_cloud' of shape (frames, n, 3[+k]); the "
+                f"dataset's has shape {tuple(pc.shape)}"
+            )
         pc = self._subsample(pc.reshape(-1, *pc.shape[-2:])[..., :3])
         agent = arrays["agent_pos"].reshape(-1, 13)
         action = arrays["action"].reshape(-1, 10)
@@ -195,10 +207,14 @@ class EquiBotPolicy(Policy):
                 f"observation 'agent_pos' must be (b, t, 13); got {tuple(agent.shape)}"
             )
         check_finite(agent, "agent_pos")
+        for k, x in (("point_cloud", pc), ("agent_pos", agent)):
+            if not x.is_floating_point():
+                raise ValueError(f"observation {k!r} must be float; got dtype {x.dtype}")
         dtype = self.encoder.edge.weight.dtype
         gravity = self._unit_gravity(out[2], dtype) if self.observes_gravity else None
         rgb = self._point_rgb(obs, pc.shape[:3], dtype) if self.observes_rgb else None
-        return pc[..., :3].to(dtype), agent.to(dtype), gravity, rgb
+        # positions keep the caller's dtype: they are centred in float64 before the network
+        return pc[..., :3], agent, gravity, rgb
 
     @staticmethod
     def _point_rgb(obs: Mapping[str, Tensor], bt_n: tuple[int, ...], dtype) -> Tensor:
@@ -256,8 +272,10 @@ class EquiBotPolicy(Policy):
         enc = self.encoder(frames.reshape(b * f, n, 3), **inputs)
         centroid = enc.centroid.reshape(b, f, 3)[:, -1]  # the latest frame canonicalises
         scale = enc.scale.reshape(b, f)[:, -1]
-        vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)
-        vec, sca = _unflat(self.normalizer.normalize(AGENT_KEY, _flat(vec, sca)), _N_AGENT_VEC)
+        vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)  # float64
+        dtype = self.encoder.edge.weight.dtype
+        flat = _flat(vec, sca).to(dtype)
+        vec, sca = _unflat(self.normalizer.normalize(AGENT_KEY, flat), _N_AGENT_VEC)
         vectors = [enc.equivariant.reshape(b, -1, 3), vec.reshape(b, -1, 3)]
         cond_vec = torch.cat(vectors + ([gravity] if gravity is not None else []), dim=1)
         cond = torch.cat(
@@ -329,9 +347,10 @@ class EquiBotPolicy(Policy):
         )
         x0 = self.normalizer.unnormalize(ACTION_KEY, rotate(x_local, q))
         vec, sca = _unflat(x0, _N_ACT_VEC)
-        return decanonicalize(
+        world = decanonicalize(  # float64: the centroid is added back exactly
             vec, sca, ACTION_COMPONENTS, self.config.action_dim, cnd["centroid"], cnd["scale"]
         )
+        return world.to(torch.promote_types(cond.dtype, self._point_cloud(obs).dtype))
 
     # ---------------------------------------------------------------- helpers
     def prepare_action_raw(self, batch: Mapping[str, Tensor]) -> Tensor:
@@ -344,12 +363,19 @@ class EquiBotPolicy(Policy):
                 f"{c.action_dim}); got {tuple(a.shape)}"
             )
         check_finite(a, "action")
-        return a.to(self.encoder.edge.weight.dtype)
+        if not a.is_floating_point():
+            raise ValueError(f"batch['action'] must be float; got dtype {a.dtype}")
+        return a  # world positions: canonicalised in float64 before the network's dtype
 
     def _canonical_action(self, a: Tensor, cnd: Mapping[str, Tensor]) -> Tensor:
         """World action (b, h, 10) -> normalized canonical action (b, h, 10)."""
         vec, sca = canonicalize(a, ACTION_COMPONENTS, cnd["centroid"], cnd["scale"])
-        return self.normalizer.normalize(ACTION_KEY, _flat(vec, sca))
+        flat = _flat(vec, sca).to(self.encoder.edge.weight.dtype)
+        return self.normalizer.normalize(ACTION_KEY, flat)
+
+    @staticmethod
+    def _point_cloud(obs: Mapping[str, Tensor]) -> Tensor:
+        return obs.get("obs/point_cloud", obs.get("point_cloud"))
 
 
 register_policy("equibot")(EquiBotConfig, EquiBotPolicy)
