@@ -12,14 +12,15 @@ from ._activation import (
     s2_activation_equivariance_error,
 )
 from ._attention import GaussianRBF, GraphAttentionBlock
-from ._film import EFiLM, iFiLM
+from ._fem import FeatureEnhancement
+from ._film import DegreeScaleFiLM, EFiLM, iFiLM
 from ._linear import EquivariantLinear, check_sh_features
 from ._norm import EquivariantLayerNorm, EquivariantRMSNorm
 from ._points import farthest_point_sampling, gather_points, knn
 from ._pool import SHMaxPool, SHUpsample
 from ._so2_conv import EdgeFrame, SO2Convolution, edge_frame, edge_rotation
 from ._spherical_conv import SphericalConv
-from ._temporal_sh import SHTemporalConv1d
+from ._temporal_sh import SHTemporalConv1d, SHTemporalConvTranspose1d
 from ._vector_neurons import (
     VecConv1d,
     VNInvariant,
@@ -33,11 +34,13 @@ from ._vector_neurons import (
 )
 
 __all__ = [
+    "DegreeScaleFiLM",
     "EdgeFrame",
     "EFiLM",
     "EquivariantLayerNorm",
     "EquivariantLinear",
     "EquivariantRMSNorm",
+    "FeatureEnhancement",
     "GaussianRBF",
     "GraphAttentionBlock",
     "NormGate",
@@ -45,6 +48,7 @@ __all__ = [
     "SeparableS2Activation",
     "SHMaxPool",
     "SHTemporalConv1d",
+    "SHTemporalConvTranspose1d",
     "SHUpsample",
     "SO2Convolution",
     "SphericalConv",
