@@ -206,6 +206,12 @@ def test_minutes_schedule_follows_a_speed_change(tmp_path):
         (dict(ema_max=1.0), "ema_max=1.0"),
         (dict(batch_size=0), "self.batch_size=0"),
         (dict(device="tpu"), "self.device='tpu'"),
+        (dict(lr=math.inf), "self.lr=inf"),
+        (dict(weight_decay=math.nan), "self.weight_decay=nan"),
+        (dict(betas=(1.0, 0.999)), "self.betas=.1.0, 0.999. must be two numbers"),
+        (dict(seed=-1), "self.seed=-1"),
+        (dict(grad_clip=math.inf), "self.grad_clip=inf"),
+        (dict(eval_workers=0), "self.eval_workers=0"),
     ],
 )
 def test_config_invariants(kw, field):

@@ -5,12 +5,17 @@ normalizer, train with the one trainer.
     torchrun --nproc_per_node 2 -m equimanip.cli train ...        # data parallel (gloo / nccl)
 
 The run directory receives ``policy/`` (the EMA policy, ``load_policy`` reads it),
-``checkpoints/``, ``log.jsonl``, ``train_config.json``, ``policy.json``, ``data.json``.
+``checkpoints/``, ``log.jsonl``, ``train_config.json``, ``policy.json``, ``data.json``,
+``overrides.json`` (hyperparameters changed on resume) and ``.lock`` (the writer's lock).
+
+A refused command (bad number, run folder in use, checkpoints present without ``--resume``,
+other data or hyperparameters on resume) writes nothing into the run folder.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -27,7 +32,7 @@ from equimanip.policies import (
     config_to_dict,
     make_policy,
 )
-from equimanip.train import TrainConfig, train
+from equimanip.train import TrainConfig, ensure_unlocked, list_checkpoints, parse_override, train
 
 __all__ = ["Args", "build_policy_config", "main"]
 
@@ -46,6 +51,13 @@ class Args:
     ``out`` exactly (its saved policy config is used); eval_*: periodic rollouts of the EMA policy
     (eval_task defaults to the store's task); compile: ``torch.compile`` the loss (the first step
     pays minutes of compilation, counted in ``minutes``).
+
+    On resume, the hyperparameters (batch_size, lr, weight_decay, warmup, grad_clip, ema, seed)
+    must equal the run's recorded ones: pass the same values, or name the ones to change in
+    ``override`` (``--override lr`` or ``--override lr,batch_size``): they apply from the
+    checkpoint's step on and are recorded in ``<out>/overrides.json``. Run settings (steps,
+    minutes, ckpt_every, log_every, eval_*, device, num_workers, compile, progress,
+    tensorboard) change freely: ``--steps`` / ``--minutes`` extend a run.
     """
 
     policy: str
@@ -75,6 +87,7 @@ class Args:
     eval_episodes: int = 10
     eval_workers: int = 1
     compile: bool = False
+    override: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         self.data, self.out = Path(self.data), Path(self.out)
@@ -83,6 +96,48 @@ class Args:
         for item in self.set:
             if "=" not in item:
                 raise ValueError(f"set: {item!r} must be key=value")
+        _check_ranges(self)
+        self.override = parse_override(self.override)
+        if self.override and not self.resume:
+            raise ValueError(
+                f"override={self.override} needs resume (it changes a resumed run's "
+                "hyperparameters)"
+            )
+
+
+# (field, smallest value) of the integer arguments; None values are "not set" where allowed
+_INT_MIN = (
+    ("steps", 1),
+    ("batch_size", 1),
+    ("seed", 0),
+    ("warmup", 0),
+    ("ckpt_every", 0),
+    ("log_every", 0),
+    ("num_workers", 0),
+    ("eval_every", 0),
+    ("eval_episodes", 1),
+    ("eval_workers", 1),
+)
+_POSITIVE = ("minutes", "lr", "grad_clip")  # finite and > 0
+_NON_NEGATIVE = ("weight_decay",)  # finite and >= 0
+
+
+def _check_ranges(args: Args) -> None:
+    """ValueError naming the first numeric argument out of its range, and its value."""
+    if args.steps is None and args.minutes is None:
+        raise ValueError("train needs steps or minutes (both are unset)")
+    for name, low in _INT_MIN:
+        value = getattr(args, name)
+        if value is not None and value < low:
+            raise ValueError(f"train: {name}={value!r} must be >= {low}")
+    for name in _POSITIVE:
+        value = getattr(args, name)
+        if value is not None and not (value > 0 and math.isfinite(value)):
+            raise ValueError(f"train: {name}={value!r} must be > 0 and finite")
+    for name in _NON_NEGATIVE:
+        value = getattr(args, name)
+        if not (value >= 0 and math.isfinite(value)):
+            raise ValueError(f"train: {name}={value!r} must be >= 0 and finite")
 
 
 def _parse_value(text: str) -> Any:
@@ -152,7 +207,8 @@ _DATA_FIELDS = (
 
 
 def _check_same_data(saved_path: Path, data_info: dict) -> None:
-    """A resumed run must train on the data it started on (its data.json is not overwritten)."""
+    """A resumed run must train on the data it started on (its data.json is not overwritten).
+    Reads only."""
     if not saved_path.is_file():
         return
     saved = json.loads(saved_path.read_text())
@@ -165,8 +221,22 @@ def _check_same_data(saved_path: Path, data_info: dict) -> None:
             )
 
 
+def _refuse_early(args: Args) -> None:
+    """The refusals that need no data, before the slow start (the trainer checks them again,
+    with everything else, before its first write). Reads only."""
+    ensure_unlocked(args.out)
+    if not args.resume and list_checkpoints(args.out):
+        raise ValueError(
+            f"out={str(args.out)!r} already holds checkpoints: pass --resume to continue the "
+            "run, or choose another out"
+        )
+
+
 def main(args: Args) -> int:
     """Train; returns 0 on success."""
+    main_rank = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes
+    if main_rank:  # another rank may already be inside train(), holding the lock
+        _refuse_early(args)
     saved = args.out / "policy.json"
     if args.resume and saved.is_file():
         doc = json.loads(saved.read_text())
@@ -229,10 +299,6 @@ def main(args: Args) -> int:
     )
     if args.resume:
         _check_same_data(args.out / "data.json", data_info)
-    main_rank = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes
-    args.out.mkdir(parents=True, exist_ok=True)
-    if main_rank:
-        (args.out / "data.json").write_text(json.dumps(data_info, indent=1))
     n_params = sum(p.numel() for p in policy.parameters())
     if main_rank:
         print(
@@ -240,7 +306,17 @@ def main(args: Args) -> int:
             f"{store.n_episodes} episodes -> {str(args.out)!r}",
             file=sys.stderr,
         )
-    res = train(policy, dataset, cfg, args.out, resume=args.resume, eval_fn=eval_fn)
+    # data.json is written by the trainer, with its own records, once every check passed
+    res = train(
+        policy,
+        dataset,
+        cfg,
+        args.out,
+        resume=args.resume,
+        override=args.override,
+        eval_fn=eval_fn,
+        run_files={"data.json": data_info},
+    )
     if main_rank:
         loss = "n/a" if res.final_loss is None else f"{res.final_loss:.4g}"
         print(

@@ -9,16 +9,21 @@ Layout of ``<run>/checkpoints/``::
         rng.safetensors         torch CPU RNG state of every rank (``torch/<rank>``, uint8)
                                 and CUDA states (``cuda/<rank>``)
         state.json              step, optimizer param groups and scalar state, scheduler, EMA,
-                                sampler position, python/numpy RNG, elapsed time, policy identity
+                                sampler position, python/numpy RNG, elapsed time, policy identity,
+                                and the size and sha256 of each file above (``files``)
     latest                      name of the newest complete checkpoint directory
+    .damaged-step_…             a damaged checkpoint a resume stepped over, kept for inspection
 
 A checkpoint is written into ``.tmp-step_…`` and renamed when complete; ``latest`` is replaced
 with ``os.replace`` after that, so an interrupted write leaves the previous checkpoint intact and
-loadable. Nothing is pickled: ``load_checkpoint`` never executes code from the files.
+loadable. Nothing is pickled: ``load_checkpoint`` never executes code from the files. A file that
+is truncated, unreadable or differs from its recorded sha256 raises :class:`CheckpointError`
+naming it; :func:`load_resume_checkpoint` then steps back to the newest intact checkpoint.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -31,16 +36,56 @@ from safetensors.torch import load_file, save_file
 
 __all__ = [
     "CHECKPOINT_DIR",
+    "CheckpointError",
     "find_latest_checkpoint",
     "list_checkpoints",
     "load_checkpoint",
+    "load_resume_checkpoint",
     "optimizer_from_flat",
     "optimizer_to_flat",
+    "quarantine_checkpoint",
     "save_checkpoint",
 ]
 
 CHECKPOINT_DIR = "checkpoints"
 _STEP_RE = re.compile(r"^step_(\d+)$")
+_DAMAGED = ".damaged-"
+_TENSOR_FILES = ("model", "ema", "optimizer", "rng")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is damaged (truncated, unreadable, or not the bytes that were saved)."""
+
+
+def _file_record(path: Path) -> dict[str, Any]:
+    digest = hashlib.sha256()  # hashlib.file_digest is 3.11+; the project supports 3.10
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return {"bytes": path.stat().st_size, "sha256": digest.hexdigest()}
+
+
+def _verify_file(path: Path, record: dict[str, Any] | None) -> None:
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {str(path)!r} is missing")
+    if record is None:  # checkpoints older than the ``files`` record: safetensors checks sizes
+        return
+    size = path.stat().st_size
+    if size != record["bytes"]:
+        raise CheckpointError(
+            f"checkpoint file {str(path)!r} has {size} bytes, {record['bytes']} were saved "
+            "(truncated or overwritten)"
+        )
+    if _file_record(path)["sha256"] != record["sha256"]:
+        raise CheckpointError(f"checkpoint file {str(path)!r} differs from its saved sha256")
+
+
+def _load_tensors(path: Path, record: dict[str, Any] | None) -> dict[str, torch.Tensor]:
+    _verify_file(path, record)
+    try:
+        return load_file(str(path))
+    except Exception as e:  # safetensors' own errors name no file
+        raise CheckpointError(f"checkpoint file {str(path)!r} is damaged: {e}") from e
 
 
 def _tensors_for_safetensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -149,7 +194,14 @@ def save_checkpoint(
         opt_tensors, opt_meta = optimizer_to_flat(optimizer)
         _write_tensors(tmp / "optimizer.safetensors", opt_tensors)
         _write_tensors(tmp / "rng.safetensors", rng)
-        _write_json(tmp / "state.json", {**state, "step": step, "optimizer": opt_meta})
+        files = {
+            p.name: _file_record(p)
+            for p in (tmp / f"{k}.safetensors" for k in _TENSOR_FILES)
+            if p.is_file()
+        }
+        _write_json(
+            tmp / "state.json", {**state, "step": step, "optimizer": opt_meta, "files": files}
+        )
         if final.exists():  # re-saving the same step (e.g. final save == periodic save)
             old = root / f".old-{name}"
             if old.exists():
@@ -171,10 +223,11 @@ def save_checkpoint(
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a checkpoint directory (or a run directory: its newest checkpoint).
+    """Read a checkpoint directory (or a run directory: its newest checkpoint, as it is).
 
     Returns ``{"path", "step", "model", "ema" (or None), "optimizer" (a state dict), "rng",
-    "state"}``. Raises FileNotFoundError naming the path when there is none.
+    "state"}``. Raises FileNotFoundError naming the path when there is none, and
+    :class:`CheckpointError` naming the file when one is damaged.
     """
     path = Path(path)
     if not (path / "state.json").is_file():
@@ -182,17 +235,78 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         if found is None:
             raise FileNotFoundError(f"no complete checkpoint under {str(path)!r}")
         path = found
-    with open(path / "state.json") as f:
-        state = json.load(f)
-    ema_file = path / "ema.safetensors"
+    state_file = path / "state.json"
+    try:
+        state = json.loads(state_file.read_text())
+        step = int(state["step"])
+        opt_meta = state["optimizer"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"checkpoint file {str(state_file)!r} is damaged: {e!r}") from e
+    records = state.get("files") or {}
+
+    def tensors(name: str) -> dict[str, torch.Tensor]:
+        file = f"{name}.safetensors"
+        return _load_tensors(path / file, records.get(file))
+
+    has_ema = (path / "ema.safetensors").is_file() or "ema.safetensors" in records
+    opt_tensors = tensors("optimizer")
+    try:
+        optimizer = optimizer_from_flat(opt_tensors, opt_meta)
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise CheckpointError(
+            f"checkpoint file {str(state_file)!r}: bad optimizer state: {e!r}"
+        ) from e
     return {
         "path": path,
-        "step": int(state["step"]),
-        "model": load_file(str(path / "model.safetensors")),
-        "ema": load_file(str(ema_file)) if ema_file.is_file() else None,
-        "optimizer": optimizer_from_flat(
-            load_file(str(path / "optimizer.safetensors")), state["optimizer"]
-        ),
-        "rng": load_file(str(path / "rng.safetensors")),
+        "step": step,
+        "model": tensors("model"),
+        "ema": tensors("ema") if has_ema else None,
+        "optimizer": optimizer,
+        "rng": tensors("rng"),
         "state": state,
     }
+
+
+def _resume_candidates(run_dir: Path) -> list[Path]:
+    """``latest`` first (it is what an uninterrupted run would load), then newest to oldest."""
+    found = [p for _, p in reversed(list_checkpoints(run_dir))]
+    latest = find_latest_checkpoint(run_dir)
+    if latest is not None and latest in found:
+        found.remove(latest)
+        found.insert(0, latest)
+    return found
+
+
+def load_resume_checkpoint(
+    run_dir: str | os.PathLike,
+) -> tuple[dict[str, Any] | None, list[tuple[Path, str]]]:
+    """The newest intact checkpoint of ``run_dir`` and the damaged ones stepped over.
+
+    Returns ``(checkpoint or None when the run has none, [(damaged path, reason), ...])``.
+    Raises :class:`CheckpointError` listing every checkpoint when none is intact. Reads only.
+    """
+    skipped: list[tuple[Path, str]] = []
+    for path in _resume_candidates(Path(run_dir)):
+        try:
+            return load_checkpoint(path), skipped
+        except CheckpointError as e:
+            skipped.append((path, str(e)))
+    if skipped:
+        reasons = "; ".join(reason for _, reason in skipped)
+        raise CheckpointError(
+            f"no intact checkpoint under {str(run_dir)!r} to resume from: {reasons}"
+        )
+    return None, []
+
+
+def quarantine_checkpoint(path: str | os.PathLike) -> Path:
+    """Move a damaged checkpoint directory aside as ``.damaged-<name>`` (no longer listed,
+    kept for inspection); returns the new path."""
+    path = Path(path)
+    target = path.with_name(f"{_DAMAGED}{path.name}")
+    n = 1
+    while target.exists():
+        n += 1
+        target = path.with_name(f"{_DAMAGED}{path.name}-{n}")
+    os.replace(path, target)
+    return target

@@ -2,10 +2,56 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
-__all__ = ["TrainConfig"]
+__all__ = [
+    "HYPERPARAMETERS",
+    "RUN_SETTINGS",
+    "TrainConfig",
+    "hyperparameter_changes",
+    "parse_override",
+]
+
+# What the optimisation trajectory depends on: a resume refuses a change unless it is overridden.
+HYPERPARAMETERS = (
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "betas",
+    "warmup",
+    "ema",
+    "ema_inv_gamma",
+    "ema_power",
+    "ema_min",
+    "ema_max",
+    "grad_clip",
+    "seed",
+)
+# How long, where and how visibly the run goes on: free to change on resume.
+RUN_SETTINGS = (
+    "steps",
+    "minutes",
+    "ckpt_every",
+    "keep_checkpoints",
+    "log_every",
+    "eval_every",
+    "eval_task",
+    "eval_settings",
+    "eval_episodes",
+    "eval_workers",
+    "num_workers",
+    "device",
+    "tensorboard",
+    "progress",
+    "find_unused_parameters",
+    "calibration_steps",
+    "compile",
+)
 
 
 @dataclass(kw_only=True)
@@ -26,6 +72,20 @@ class TrainConfig:
 
     ``batch_size`` is the global batch: under ``torchrun`` each of the ``w`` processes draws
     ``batch_size // w`` samples (it must divide).
+
+    On resume, the fields split in two (``HYPERPARAMETERS`` / ``RUN_SETTINGS``):
+
+    - hyperparameters, which the optimisation trajectory depends on (``batch_size``, ``lr``,
+      ``weight_decay``, ``betas``, ``warmup``, ``ema`` and its ``ema_*`` schedule, ``grad_clip``,
+      ``seed``): a value other than the checkpoint's is refused unless the field is named in
+      ``train(..., override=...)``; an overridden value is used from the checkpoint's step on
+      (the new lr through the same schedule, a new batch size in the sampler, ``ema`` on starts a
+      fresh average from the resumed weights, off drops it) and recorded in
+      ``<run>/overrides.json`` as ``{"step", "field", "old", "new"}``;
+    - run settings (``steps``, ``minutes``, checkpoint / log / eval cadence, device, workers,
+      ``compile``, ``calibration_steps``, progress, TensorBoard): free to change. A larger
+      ``steps`` extends the run and its cosine; ``minutes`` is a total budget including the time
+      already spent.
     """
 
     steps: int | None = None
@@ -69,10 +129,14 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: {self.minutes=} must be a positive number")
         if self.batch_size < 1:
             raise ValueError(f"TrainConfig: {self.batch_size=} must be >= 1")
-        if not (self.lr > 0):
+        if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"TrainConfig: {self.lr=} must be > 0")
-        if self.weight_decay < 0:
+        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
             raise ValueError(f"TrainConfig: {self.weight_decay=} must be >= 0")
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"TrainConfig: {self.betas=} must be two numbers in [0, 1)")
+        if self.seed < 0:
+            raise ValueError(f"TrainConfig: {self.seed=} must be >= 0")
         if self.warmup < 0:
             raise ValueError(f"TrainConfig: {self.warmup=} must be >= 0")
         if not (0.0 <= self.ema_min <= self.ema_max < 1.0):
@@ -80,11 +144,13 @@ class TrainConfig:
                 f"TrainConfig: need 0 <= ema_min <= ema_max < 1, got {self.ema_min=}, "
                 f"{self.ema_max=}"
             )
-        if self.ema_inv_gamma <= 0 or self.ema_power <= 0:
+        if not (self.ema_inv_gamma > 0 and self.ema_power > 0) or math.isinf(self.ema_inv_gamma):
             raise ValueError(
                 f"TrainConfig: {self.ema_inv_gamma=} and {self.ema_power=} must be > 0"
             )
-        if self.grad_clip is not None and not (self.grad_clip > 0):
+        if self.grad_clip is not None and not (
+            self.grad_clip > 0 and math.isfinite(self.grad_clip)
+        ):
             raise ValueError(f"TrainConfig: {self.grad_clip=} must be > 0 or None")
         for name in ("ckpt_every", "log_every", "eval_every", "num_workers"):
             if getattr(self, name) < 0:
@@ -93,6 +159,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: {self.keep_checkpoints=} must be >= 1")
         if self.eval_every > 0 and self.eval_episodes < 1:
             raise ValueError(f"TrainConfig: {self.eval_episodes=} must be >= 1")
+        if self.eval_workers < 1:
+            raise ValueError(f"TrainConfig: {self.eval_workers=} must be >= 1")
         if self.calibration_steps < 1:
             raise ValueError(f"TrainConfig: {self.calibration_steps=} must be >= 1")
         if self.device != "auto" and not (
@@ -101,3 +169,44 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: {self.device=} must be auto, cpu, cuda[:i] or mps")
         self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
         self.eval_settings = tuple(self.eval_settings)
+
+
+def parse_override(items: Iterable[str]) -> tuple[str, ...]:
+    """Hyperparameter names from ``("lr,batch-size", "seed")``-style items (commas or items;
+    a flag's ``-`` reads as ``_``).
+
+    Raises ValueError naming a field that is not a hyperparameter.
+    """
+    names: list[str] = []
+    for item in items:
+        for name in (n.strip().replace("-", "_") for n in str(item).split(",")):
+            if not name:
+                continue
+            if name not in HYPERPARAMETERS:
+                kind = "a run setting, free to change" if name in RUN_SETTINGS else "unknown"
+                raise ValueError(
+                    f"override: {name!r} is not a hyperparameter ({kind}); hyperparameters: "
+                    f"{', '.join(HYPERPARAMETERS)}"
+                )
+            if name not in names:
+                names.append(name)
+    return tuple(names)
+
+
+def _as_json(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=str))
+
+
+def hyperparameter_changes(
+    saved: Mapping[str, Any] | None, cfg: TrainConfig
+) -> list[tuple[str, Any, Any]]:
+    """``(field, saved value, cfg value)`` for each hyperparameter that differs from ``saved``
+    (a checkpoint's ``train_config``; fields it lacks, as in older checkpoints, are skipped)."""
+    if not saved:
+        return []
+    now = _as_json(dataclasses.asdict(cfg))
+    return [
+        (name, saved[name], now[name])
+        for name in HYPERPARAMETERS
+        if name in saved and _as_json(saved[name]) != now[name]
+    ]

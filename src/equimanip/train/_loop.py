@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -23,12 +24,13 @@ from tqdm.auto import tqdm
 
 from equimanip.policies import Policy, save_policy
 
-from ._checkpoint import find_latest_checkpoint, load_checkpoint, save_checkpoint
-from ._config import TrainConfig
+from ._checkpoint import save_checkpoint
+from ._config import TrainConfig, hyperparameter_changes, parse_override
 from ._distributed import DistInfo, setup_distributed
 from ._ema import EMA
-from ._logging import RunLogger
+from ._resume import check_run_files, refuse_changes, resume_point, run_signature
 from ._sampler import ResumableSampler
+from ._start import Start, record_start, set_hyperparameters, take_run
 
 __all__ = ["CosineWithWarmup", "TrainResult", "policy_identity", "train"]
 
@@ -183,30 +185,57 @@ def train(
     out_dir: str | Path,
     resume: bool = False,
     *,
+    override: Iterable[str] = (),
     eval_fn: EvalFn | None = None,
     callbacks: Iterable[StepCallback] = (),
     export: bool = True,
+    run_files: Mapping[str, Any] | None = None,
 ) -> TrainResult:
     """Train ``policy`` on ``dataset`` into the run directory ``out_dir``.
 
     ``policy``: an ``nn.Module`` with ``compute_loss(batch) -> (loss, metrics)`` (its normalizer
     already fitted); ``dataset[i]``: a dict of tensors (collated with the default collate).
-    ``resume``: continue from the newest checkpoint of ``out_dir`` exactly (same batches, same RNG
-    stream, same schedule); without it, a run directory holding checkpoints is refused.
+    ``resume``: continue from the newest intact checkpoint of ``out_dir`` exactly (same batches,
+    same RNG stream, same schedule; a damaged newer one is moved aside as ``.damaged-step_…``,
+    with a warning naming both); without it, a run directory holding checkpoints is refused.
+    ``override``: hyperparameters (``TrainConfig``'s docstring lists them) that may differ from
+    the checkpoint's, as names or comma-separated names; a change not named is refused.
     ``eval_fn(policy, step) -> metrics``: called on rank 0 every ``cfg.eval_every`` steps with
     the EMA policy; its metrics go to the log. ``callbacks``: ``fn(step, record)`` after every
     step on every rank (a callback may raise to stop the run). ``export``: at the end, rank 0 saves
     the EMA policy with ``equimanip.policies.save_policy`` to ``<out_dir>/policy``.
+    ``run_files``: ``{file name: JSON document}`` written into ``out_dir`` with the run's own
+    records (the command's ``data.json``).
+
+    Every check (configuration, checkpoint, policy, data, hyperparameters) runs before the
+    first write into ``out_dir``: a refused call leaves the folder as it was. Rank 0 then holds
+    an exclusive lock on ``out_dir`` (``RunLock``) until ``train`` returns; a second writer is
+    refused with ``RunLockedError`` naming the holder.
 
     Under ``torchrun`` every process calls ``train``; gradients are averaged by
     ``DistributedDataParallel`` and only rank 0 logs and writes files.
     """
     if not hasattr(policy, "compute_loss"):
         raise ValueError(f"policy {type(policy).__name__} has no compute_loss(batch)")
+    start = Start(resume, parse_override(override), check_run_files(run_files))
+    if start.override and not resume:
+        raise ValueError(f"override={start.override} needs resume=True (it changes a resumed run)")
     info = setup_distributed(cfg.device)
     run_dir = Path(out_dir)
     try:
-        return _train(policy, dataset, cfg, run_dir, resume, eval_fn, list(callbacks), export, info)
+        with contextlib.ExitStack() as run_stack:  # holds the run folder's lock
+            return _train(
+                policy,
+                dataset,
+                cfg,
+                run_dir,
+                start,
+                eval_fn,
+                list(callbacks),
+                export,
+                info,
+                run_stack,
+            )
     finally:
         if info.initialized_here and dist.is_initialized():
             dist.destroy_process_group()
@@ -217,11 +246,12 @@ def _train(
     dataset: Dataset,
     cfg: TrainConfig,
     run_dir: Path,
-    resume: bool,
+    start: Start,
     eval_fn: EvalFn | None,
     callbacks: list[StepCallback],
     export: bool,
     info: DistInfo,
+    run_stack: contextlib.ExitStack,
 ) -> TrainResult:
     device = info.device
     if cfg.batch_size % info.world_size:
@@ -233,29 +263,22 @@ def _train(
     if n < 1:
         raise ValueError("dataset is empty")
 
-    ckpt = None
-    if resume:
-        if find_latest_checkpoint(run_dir) is not None:
-            ckpt = load_checkpoint(run_dir)
-        elif info.is_main:
-            warnings.warn(
-                f"resume: no checkpoint in {str(run_dir)!r}, starting fresh", stacklevel=3
-            )
-    elif find_latest_checkpoint(run_dir) is not None:
-        raise ValueError(
-            f"out_dir={str(run_dir)!r} already holds checkpoints: pass resume=True to continue "
-            "the run, or choose another out_dir"
-        )
-    if info.distributed:  # every rank must agree on whether a checkpoint was found
-        flags = _gather(ckpt is not None, info)
+    # -- checks: nothing below writes into run_dir until take_run ----------------------------
+    signature = run_signature(run_dir)
+    ckpt, skipped = resume_point(run_dir, start.resume)
+    if info.distributed:  # every rank must agree on the checkpoint
+        flags = _gather(None if ckpt is None else ckpt["step"], info)
         if len(set(flags)) != 1:
             raise RuntimeError(f"ranks disagree on the checkpoint to resume from: {flags}")
+    if start.resume and ckpt is None and info.is_main:
+        warnings.warn(f"resume: no checkpoint in {str(run_dir)!r}, starting fresh", stacklevel=3)
 
     torch.manual_seed(cfg.seed + info.rank)
     random.seed(cfg.seed + info.rank)
     np.random.seed((cfg.seed + info.rank) % 2**32)
 
     identity = policy_identity(policy)
+    changes: list[tuple[str, Any, Any]] = []
     if ckpt is not None:
         saved = ckpt["state"].get("policy", {})
         if (saved.get("class"), saved.get("name")) != (identity["class"], identity["name"]):
@@ -270,6 +293,8 @@ def _train(
                 f"samples, this one has {n}: resume with the run's own data, or train into a new "
                 "out_dir"
             )
+        changes = hyperparameter_changes(ckpt["state"].get("train_config"), cfg)
+        refuse_changes(changes, start.override, ckpt)
         try:
             policy.load_state_dict(ckpt["model"])
         except RuntimeError as e:
@@ -308,11 +333,13 @@ def _train(
         schedule.warmup = cfg.warmup
         if cfg.steps is not None:
             schedule.total = cfg.steps
+        set_hyperparameters(optimizer, scheduler, cfg)
         if ema is not None:
-            if ckpt["ema"] is None:
+            if ckpt["ema"] is not None:
+                ema.model.load_state_dict(ckpt["ema"])
+                ema.load_state(st["ema"])
+            elif "ema" not in {name for name, _, _ in changes}:  # an override starts it afresh
                 raise ValueError(f"checkpoint {str(ckpt['path'])!r} has no EMA weights")
-            ema.model.load_state_dict(ckpt["ema"])
-            ema.load_state(st["ema"])
         step, batches, prior_elapsed = int(st["step"]), int(st["batches"]), float(st["elapsed_s"])
         saved_world = int(st.get("world_size", 1))
         if saved_world == info.world_size:
@@ -328,18 +355,25 @@ def _train(
                 stacklevel=3,
             )
 
-    if info.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "train_config.json").write_text(
-            json.dumps(dataclasses.asdict(cfg), indent=1, default=str)
-        )
-        (run_dir / "policy.json").write_text(json.dumps(identity, indent=1))
+    # the sampler's size check is a refusal too: built before anything is written
+    sampler = ResumableSampler(
+        n,
+        batch_size=per_rank,
+        seed=cfg.seed,
+        rank=info.rank,
+        world_size=info.world_size,
+        start_batch=batches,
+    )
+
+    # -- every check passed: from here on rank 0 owns and writes run_dir ----------------------
+    lock = take_run(run_dir, signature, info)
+    if lock is not None:
+        run_stack.callback(lock.release)  # released when train returns or raises
     logger = (
-        RunLogger(run_dir, tensorboard=cfg.tensorboard, truncate_after=step if ckpt else None)
+        record_start(run_dir, cfg, identity, start, ckpt, skipped, changes, step)
         if info.is_main
         else None
     )
-
     model: nn.Module = _LossModule(policy)
     if info.distributed:
         model = DistributedDataParallel(
@@ -353,14 +387,6 @@ def _train(
         # static shapes (every step's batch has the same size): dynamo's automatic dynamic
         # shapes turn the action chunk's length symbolic and torch.randn(shape) then fails
         model = torch.compile(model, dynamic=False)
-    sampler = ResumableSampler(
-        n,
-        batch_size=per_rank,
-        seed=cfg.seed,
-        rank=info.rank,
-        world_size=info.world_size,
-        start_batch=batches,
-    )
     if hasattr(dataset, "get_batch") and cfg.num_workers == 0:
         # one fancy-indexing gather per key (SequenceDataset.get_batch) instead of collating
         batch_iter = _gather_batches(dataset, sampler, per_rank)
