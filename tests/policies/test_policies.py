@@ -250,3 +250,31 @@ def test_loss_traces_without_graph_breaks(name, store):
     explained = torch._dynamo.explain(policy.compute_loss)(batch)
     reasons = [r.reason.splitlines()[0] for r in explained.break_reasons]
     assert (explained.graph_count, reasons) == (1, [])
+
+
+def test_dp_observes_the_wrist_camera():
+    """Diffusion Policy's standard input: the wrist image through the GroupNorm ResNet-18."""
+    from equimanip.data import make_synthetic_store
+
+    store = make_synthetic_store(
+        None, n_episodes=2, episode_len=20, n_points=16, wrist_rgb=(84, 84)
+    )
+    torch.manual_seed(0)
+    policy = make_policy(config_class("dp").tiny(obs_keys=("agent_pos", "wrist_rgb")))
+    policy.fit_normalizer(store)
+    batch = batch_for(policy, store, b=2)
+    assert batch["obs/wrist_rgb"].dtype == torch.uint8
+    loss, _ = policy.compute_loss(batch)
+    loss.backward()
+    trunk = policy.encoder.encoders["wrist_rgb"].trunk
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in trunk.parameters())
+    policy.eval()
+    obs = {k: v for k, v in batch.items() if k.startswith("obs/")}
+    a = policy.predict_action(obs, torch.Generator().manual_seed(0))
+    other = {**obs, "obs/wrist_rgb": 255 - obs["obs/wrist_rgb"]}
+    b = policy.predict_action(other, torch.Generator().manual_seed(0))
+    assert not torch.allclose(a, b), "the image does not reach the action"
+    with pytest.raises(ValueError, match="'wrist_rgb' must have shape"):
+        policy.predict_action({**obs, "obs/wrist_rgb": obs["obs/wrist_rgb"][..., :40, :40, :]})
+    with pytest.raises(ValueError, match="needs observation key 'wrist_rgb'"):
+        policy.predict_action({"obs/agent_pos": obs["obs/agent_pos"]})

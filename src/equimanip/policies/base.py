@@ -247,7 +247,9 @@ class Policy(nn.Module):
         """Check and normalize observations.
 
         Accepts ``obs/<key>`` or ``<key>`` names; returns ``{key: (b, n_obs_steps, ...)}``
-        normalized (float), point clouds sliced to ``point_dim`` channels. Raises ValueError
+        normalized and cast to the network's dtype, point clouds sliced to ``point_dim``
+        channels; ``wrist_rgb`` frames pass as they are (the image encoder checks and
+        normalizes them). Raises ValueError
         naming a missing key, a wrong number of steps, or a key holding NaN.
         """
         out = {}
@@ -262,7 +264,10 @@ class Policy(nn.Module):
                     f"observation {k!r} must be (b, n_obs_steps={self.config.n_obs_steps}, ...);"
                     f" got shape {tuple(x.shape)}"
                 )
-            if not x.is_floating_point() and k != "wrist_rgb":  # images may be uint8
+            if k == "wrist_rgb":  # frames go as stored: the image encoder normalizes them
+                out[k] = x
+                continue
+            if not x.is_floating_point():
                 raise ValueError(
                     f"observation {k!r} must be a float tensor (world frame, metres); "
                     f"got dtype {x.dtype}"

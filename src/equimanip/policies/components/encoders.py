@@ -1,16 +1,18 @@
-"""Observation encoders: a low-dimensional state MLP and DP3's point MLP.
+"""Observation encoders: a low-dimensional state MLP, DP3's point MLP, the wrist-camera ResNet.
 
-Both encode each observation frame independently; :class:`ObservationEncoder` concatenates the
+Each encodes every observation frame independently; :class:`ObservationEncoder` concatenates the
 per-key features of every frame into the global condition of the denoiser.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor, nn
+
+from .image import ImageEncoder, ImageEncoderConfig
 
 __all__ = ["ObsEncoderConfig", "ObservationEncoder", "PointMLPEncoder", "StateEncoder"]
 
@@ -25,6 +27,8 @@ class ObsEncoderConfig:
         point_layernorm: LayerNorm after each point linear (DP3: yes; vanilla PointNet: no).
         state_hidden: hidden widths of the state MLP.
         state_out_dim: state feature size; 0 passes the normalized state through unchanged.
+        image: the ``wrist_rgb`` encoder (Diffusion Policy: ResNet-18 with GroupNorm, spatial
+            softmax, 64-d per camera), used when the policy observes ``wrist_rgb``.
     """
 
     point_channels: tuple[int, ...] = (64, 128, 256)
@@ -32,6 +36,7 @@ class ObsEncoderConfig:
     point_layernorm: bool = True
     state_hidden: tuple[int, ...] = (64,)
     state_out_dim: int = 64
+    image: ImageEncoderConfig = field(default_factory=lambda: ImageEncoderConfig(out_dim=64))
 
     def __post_init__(self) -> None:
         self.point_channels, self.state_hidden = (
@@ -109,8 +114,10 @@ class StateEncoder(nn.Module):
 class ObservationEncoder(nn.Module):
     """Normalized observations ``{key: (b, t, ...)}`` -> global condition (b, t * feature_dim).
 
-    ``point_cloud`` (b, t, n, point_dim) goes through :class:`PointMLPEncoder`; ``agent_pos``
-    (and any other flat key, given in ``state_dims``) through :class:`StateEncoder`.
+    ``point_cloud`` (b, t, n, point_dim) goes through :class:`PointMLPEncoder`, ``wrist_rgb``
+    (b, t, H, W, 3) uint8 through :class:`ImageEncoder` (random crops in training mode), and
+    ``agent_pos`` (and any other flat key, given in ``state_dims``) through
+    :class:`StateEncoder`.
     Each frame is encoded once: frames are folded into the batch.
     """
 
@@ -132,6 +139,8 @@ class ObservationEncoder(nn.Module):
                 self.encoders[k] = PointMLPEncoder(
                     point_dim, config.point_channels, config.point_out_dim, config.point_layernorm
                 )
+            elif k == "wrist_rgb":
+                self.encoders[k] = ImageEncoder(config.image, key=k)
             elif k in state_dims:
                 self.encoders[k] = StateEncoder(
                     state_dims[k], config.state_hidden, config.state_out_dim
@@ -139,7 +148,7 @@ class ObservationEncoder(nn.Module):
             else:
                 raise ValueError(
                     f"ObservationEncoder: no encoder for obs key {k!r} "
-                    f"(point_cloud or {sorted(state_dims)})"
+                    f"(point_cloud, wrist_rgb or {sorted(state_dims)})"
                 )
         self.feature_dim = sum(e.out_dim for e in self.encoders.values())
         self.out_dim = self.feature_dim * n_obs_steps

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 from ..base import PolicyConfig
 from ..components import ObsEncoderConfig, SchedulerConfig, UNetConfig
+from ..components.image import ImageEncoderConfig
 
 __all__ = ["DPConfig"]
 
@@ -25,7 +26,8 @@ def _dp_scheduler() -> SchedulerConfig:
 
 @dataclass(kw_only=True)
 class DPConfig(PolicyConfig):
-    """``dp``: state (``agent_pos``) or point-cloud observations, DDPM 100 steps, epsilon.
+    """``dp``: state (``agent_pos``), wrist-camera (``wrist_rgb``, Diffusion Policy's standard
+    image input) or point-cloud observations, DDPM 100 steps, epsilon.
 
     Sub-configs: ``unet`` (paper widths 256/512/1024; :meth:`cpu` uses 64/128/256),
     ``encoder``, ``scheduler``.
@@ -62,12 +64,18 @@ class DPConfig(PolicyConfig):
                 point_out_dim=16,
                 state_hidden=(16,),
                 state_out_dim=min(enc.state_out_dim, 16),
+                image=ImageEncoderConfig.tiny(),
             ),
         )
         return cls(**kwargs)
 
     @classmethod
     def cpu(cls, **kwargs) -> DPConfig:
-        """The small CPU preset (U-Net 64/128/256)."""
+        """The small CPU preset (U-Net 64/128/256; a width-16 ResNet-18 for ``wrist_rgb``)."""
         kwargs.setdefault("unet", UNetConfig.cpu())
+        defaults = {f.name: f for f in dataclasses.fields(cls)}
+        enc = defaults["encoder"].default_factory()
+        kwargs.setdefault(
+            "encoder", dataclasses.replace(enc, image=ImageEncoderConfig.cpu(out_dim=64))
+        )
         return cls(**kwargs)
