@@ -16,7 +16,8 @@ def test_usage_and_unknown_command(capsys):
 def test_check_json_subset(capsys):
     assert main(["check", "--json", "--elements", "3", "--only", "geometry"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert rows and all(set(r) == {"layer", "group", "err64", "err32", "ok"} for r in rows)
+    keys = {"layer", "group", "err64", "err32", "max64", "max32", "ok"}
+    assert rows and all(set(r) == keys for r in rows)
     assert all(r["ok"] and r["err64"] < 1e-10 for r in rows)
 
 

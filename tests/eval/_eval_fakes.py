@@ -73,3 +73,43 @@ class LineEnv:
         img = np.zeros((16, 16, 3), np.uint8)
         img[:, int(np.clip(self.x + 8, 0, 15))] = 255
         return img
+
+
+class FailingLineEnv(LineEnv):
+    """A LineEnv whose episode ``fail_at = (setting, seed)`` fails on its first step:
+    ``how="kill"`` SIGKILLs its own process (a segfault or an out-of-memory kill),
+    ``"raise"`` raises RuntimeError, ``"hang"`` sleeps for an hour.
+    Picklable through ``functools.partial(FailingLineEnv, fail_at=..., how=...)``."""
+
+    def __init__(self, task, setting="canonical", seed=0, *, fail_at, how="kill", **kw) -> None:
+        super().__init__(task, setting, seed)
+        self.fail_at, self.how = tuple(fail_at), how
+
+    def reset(self, *, seed=None):
+        self.seed = seed
+        return super().reset(seed=seed)
+
+    def step(self, action):
+        if (self.setting, self.seed) == self.fail_at:
+            if self.how == "kill":
+                import os
+                import signal
+
+                os.kill(os.getpid(), signal.SIGKILL)
+            if self.how == "hang":
+                import time
+
+                time.sleep(3600)
+            raise RuntimeError(f"simulated failure in {self.setting} seed {self.seed}")
+        return super().step(action)
+
+
+class BrokenInWorkerPolicy(ScriptedPolicy):
+    """A ScriptedPolicy that cannot be set up in a worker process (its start-up fails there)."""
+
+    def eval(self):
+        import multiprocessing
+
+        if multiprocessing.parent_process() is not None:
+            raise RuntimeError("simulated start-up failure in a worker")
+        return super().eval()

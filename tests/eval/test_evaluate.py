@@ -97,6 +97,11 @@ def test_evaluate_two_workers_matches_one(tmp_path):
         (dict(workers=0), "workers=0"),
         (dict(settings=()), "settings is empty"),
         (dict(seed_offset=-1), "seed_offset=-1"),
+        (dict(max_steps=-3), "max_steps=-3"),  # wrote a 0% table
+        (dict(max_steps=0), "max_steps=0"),
+        (dict(gifs=-1), "gifs=-1"),
+        (dict(n_points=0), "n_points=0"),
+        (dict(episode_timeout=0.0), "episode_timeout=0.0"),
     ],
 )
 def test_evaluate_bad_input(kw, msg):
@@ -147,3 +152,53 @@ def test_policy_object_is_evaluated_on_its_stores_clouds(monkeypatch):
     assert seen and all(
         (k["n_points"], k["table_points"], k["gripper_points"]) == (64, False, False) for k in seen
     ), seen
+
+
+def _run_dir(tmp_path, task):
+    """A run directory naming its task; its policy is not loadable (the check comes first)."""
+    run = tmp_path / "run"
+    (run / "policy").mkdir(parents=True)
+    (run / "policy" / "config.json").write_text("{}")
+    (run / "data.json").write_text(json.dumps({"task": task}))
+    return run
+
+
+def test_run_is_refused_on_a_task_it_was_not_trained_on(tmp_path):
+    run = _run_dir(tmp_path, "pick_place")
+    with pytest.raises(ValueError, match="task='line', but the run was trained on task 'pick_pl"):
+        evaluate(run, "line", make_env=LineEnv, out_dir=tmp_path / "ev", progress=False)
+    assert not (tmp_path / "ev").exists()
+
+
+def test_corrupt_data_json_is_named(tmp_path):
+    run = _run_dir(tmp_path, "pick_place")
+    (run / "data.json").write_text('{"task": "pick_pl')  # cut short
+    with pytest.raises(ValueError, match="data.json' is not valid JSON"):
+        evaluate(run, "pick_place", make_env=LineEnv, progress=False)
+    (run / "data.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="data.json' holds a list, not a JSON object"):
+        evaluate(run, "pick_place", make_env=LineEnv, progress=False)
+
+
+def test_task_check_accepts_own_task_multi_and_explicit_other():
+    from equimanip.eval._evaluate import _check_task
+
+    _check_task("pick_place", {"task": "pick_place"}, allow_other_task=False)
+    _check_task("pick_place", {"task": "multi"}, allow_other_task=False)  # any of its tasks
+    _check_task("pick_place", {}, allow_other_task=False)  # a saved policy names no task
+    _check_task("lift", {"task": "pick_place"}, allow_other_task=True)
+    with pytest.raises(ValueError, match="allow_other_task"):
+        _check_task("lift", {"task": "pick_place"}, allow_other_task=False)
+
+
+def test_other_task_is_recorded(tmp_path):
+    """run_info (the trainer's statement) is recorded, not enforced: its eval task is chosen."""
+    res = evaluate(
+        ScriptedPolicy(), "line", episodes=2, make_env=LineEnv, run_info={"task": "reach"},
+        out_dir=tmp_path, progress=False,
+    )  # fmt: skip
+    assert (res["trained_task"], res["other_task"], res["partial"]) == ("reach", True, False)
+    assert "**scripted** on `line` (trained on `reach`)" in (tmp_path / "results.md").read_text()
+    same = evaluate(ScriptedPolicy(), "line", episodes=2, make_env=LineEnv, progress=False,
+                    run_info={"task": "line"})  # fmt: skip
+    assert (same["trained_task"], same["other_task"]) == ("line", False)

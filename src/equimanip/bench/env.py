@@ -48,6 +48,8 @@ class Args:
             raise ValueError(f"repeats must be >= 1, got {self.repeats=}")
         if self.n_points < 1:
             raise ValueError(f"n_points must be >= 1, got {self.n_points=}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed=}")
         if self.obs_mode not in ("full", "pc", "rgb", "state"):
             raise ValueError(f"obs_mode must be full | pc | rgb | state, got {self.obs_mode=}")
 

@@ -58,6 +58,10 @@ class Args:
                 raise ValueError(f"{name} must be >= 1, got {name}={v!r}")
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0, got threads={self.threads!r}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got seed={self.seed!r}")
+        if self.lmax < 0:
+            raise ValueError(f"lmax must be >= 0, got lmax={self.lmax!r}")
         if not 0 <= self.mmax <= self.lmax:
             raise ValueError(f"mmax must be in [0, lmax={self.lmax}], got mmax={self.mmax!r}")
         if self.k > self.cloud:

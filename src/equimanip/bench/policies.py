@@ -58,8 +58,9 @@ class Args:
     json: bool = False
 
     def __post_init__(self) -> None:
-        if self.repeats < 1:
-            raise ValueError(f"repeats must be >= 1, got {self.repeats}")
+        for name in ("repeats", "n_points", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {name}={getattr(self, name)}")
 
 
 def main(args: Args) -> int:

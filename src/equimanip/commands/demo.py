@@ -52,6 +52,13 @@ class Args:
             raise ValueError(f"minutes={self.minutes} must be > 0")
         if self.episodes < 1:
             raise ValueError(f"episodes={self.episodes} must be >= 1")
+        for name in ("n_points", "batch_size", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.seed < 0:
+            raise ValueError(f"seed={self.seed} must be >= 0")
+        if not [s for s in self.settings.split(",") if s.strip()]:
+            raise ValueError(f"settings={self.settings!r} names no setting")
 
 
 def _say(msg: str) -> None:

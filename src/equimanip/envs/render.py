@@ -43,6 +43,8 @@ class Args:
             raise ValueError(f"width and height must be >= 16, got {self.width=}, {self.height=}")
         if self.fps <= 0:
             raise ValueError(f"fps must be > 0, got {self.fps=}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed=}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps=}")
         if self.noise < 0:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import json
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -17,16 +16,47 @@ from torch import nn
 
 from equimanip.policies import ChunkedController, load_policy
 
+from ._errors import EvaluationError
 from ._report import write_report
 from ._stats import wilson_interval
+from ._workers import WorkerFailed, run_in_workers
 
-__all__ = ["EVAL_SEED_OFFSET", "load_for_eval", "evaluate", "rollout"]
+__all__ = ["EVAL_SEED_OFFSET", "evaluate", "load_for_eval", "read_run_info", "rollout"]
 
 # Demonstrations are collected from seed 0 upwards; evaluation seeds start here, so the two never
 # overlap for any realistic number of demonstrations.
 EVAL_SEED_OFFSET = 10_000
+# With an episode timeout, a worker's start-up (spawn, imports, loading the policy) gets at least
+# this long: it can take far longer than one episode on a loaded machine.
+WORKER_STARTUP_TIMEOUT_S = 300.0
 
 EnvFactory = Callable[..., Any]
+
+
+def read_run_info(run: str | os.PathLike) -> dict:
+    """The ``data.json`` of a training run directory (``{}`` for a saved policy directory).
+
+    Raises ValueError when ``run`` is neither (no ``policy/config.json``, no ``config.json``),
+    or when its data.json is not a JSON object.
+    """
+    path = Path(run)
+    if (path / "policy" / "config.json").is_file():
+        data = path / "data.json"
+        if not data.is_file():
+            return {}
+        try:
+            info = json.loads(data.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{str(data)!r} is not valid JSON: {err}") from err
+        if not isinstance(info, dict):
+            raise ValueError(f"{str(data)!r} holds a {type(info).__name__}, not a JSON object")
+        return info
+    if (path / "config.json").is_file():
+        return {}
+    raise ValueError(
+        f"policy_or_run={str(run)!r} is neither a run directory (with policy/) "
+        "nor a saved policy (with config.json)"
+    )
 
 
 def load_for_eval(policy_or_run: nn.Module | str | os.PathLike) -> tuple[nn.Module, dict]:
@@ -34,17 +64,10 @@ def load_for_eval(policy_or_run: nn.Module | str | os.PathLike) -> tuple[nn.Modu
     ``policy/``) -> (policy in eval mode on CPU, info about the run: ``data.json`` if any)."""
     if isinstance(policy_or_run, nn.Module):
         return policy_or_run.eval(), {}
+    info = read_run_info(policy_or_run)
     path = Path(policy_or_run)
-    info: dict = {}
     if (path / "policy" / "config.json").is_file():
-        if (path / "data.json").is_file():
-            info = json.loads((path / "data.json").read_text())
         path = path / "policy"
-    elif not (path / "config.json").is_file():
-        raise ValueError(
-            f"policy_or_run={str(policy_or_run)!r} is neither a run directory (with policy/) "
-            "nor a saved policy (with config.json)"
-        )
     return load_policy(path), info
 
 
@@ -175,6 +198,58 @@ def _close_envs() -> None:
     _STATE.clear()
 
 
+def _check_numbers(
+    episodes: int,
+    workers: int,
+    seed_offset: int,
+    gifs: int,
+    max_steps: int | None,
+    n_points: int | None,
+    episode_timeout: float | None,
+) -> None:
+    if episodes < 1:
+        raise ValueError(f"evaluate: episodes={episodes} must be >= 1")
+    if workers < 1:
+        raise ValueError(f"evaluate: workers={workers} must be >= 1")
+    if seed_offset < 0:
+        raise ValueError(f"evaluate: seed_offset={seed_offset} must be >= 0")
+    if gifs < 0:
+        raise ValueError(f"evaluate: gifs={gifs} must be >= 0")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"evaluate: max_steps={max_steps} must be >= 1 (or None: the task's)")
+    if n_points is not None and n_points < 1:
+        raise ValueError(f"evaluate: n_points={n_points} must be >= 1 (or None: the run's)")
+    if episode_timeout is not None and not episode_timeout > 0:
+        raise ValueError(f"evaluate: episode_timeout={episode_timeout} must be > 0 (or None)")
+
+
+def _check_task(task: str, own_info: dict, allow_other_task: bool) -> None:
+    """Refuse a task other than the one the run's data.json names (``multi``: any task)."""
+    trained = own_info.get("task")
+    if trained and trained != "multi" and trained != task and not allow_other_task:
+        raise ValueError(
+            f"evaluate: task={task!r}, but the run was trained on task {trained!r} (its "
+            "data.json): evaluate on its own task, or pass allow_other_task=True "
+            "(--allow-other-task) to evaluate it on another one"
+        )
+
+
+def _summary(rs: list[dict]) -> dict[str, Any]:
+    """One setting's row; a setting with no finished episode (a partial run) has no rate."""
+    rs = sorted(rs, key=lambda r: r["seed"])
+    n, k = len(rs), sum(r["success"] for r in rs)
+    lo, hi = wilson_interval(k, n) if n else (None, None)
+    return {
+        "episodes": n,
+        "successes": k,
+        "success_rate": k / n if n else None,
+        "ci_low": lo,
+        "ci_high": hi,
+        "mean_steps": float(np.mean([r["steps"] for r in rs])) if n else None,
+        "results": rs,
+    }
+
+
 def evaluate(
     policy_or_run: nn.Module | str | os.PathLike,
     task: str | None = None,
@@ -189,6 +264,8 @@ def evaluate(
     n_points: int | None = None,
     run_info: dict | None = None,
     make_env: EnvFactory | None = None,
+    allow_other_task: bool = False,
+    episode_timeout: float | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Roll out a policy for ``episodes`` episodes in each setting; success with Wilson 95% CIs.
@@ -197,31 +274,40 @@ def evaluate(
     ``policy/``; the run's ``data.json`` supplies ``task`` and ``n_points`` when not given).
     Episode ``i`` of every setting uses env seed ``seed_offset + i`` (demonstrations use seeds
     from 0, so the default offset 10 000 keeps them disjoint; the same scene variation is then
-    seen in every setting, under that setting's transform). workers > 1: a spawn pool of that
-    many processes with one torch thread each. out_dir: write ``results.json``, ``results.md``,
+    seen in every setting, under that setting's transform). workers > 1: that many spawned
+    processes with one torch thread each. out_dir: write ``results.json``, ``results.md``,
     ``success_rate.png`` (and ``gifs/`` with the first ``gifs`` episodes of each setting).
     run_info: a run's ``data.json`` contents (``task``, ``n_points``, ``table_points``,
     ``gripper_points``) for a policy object, which carries none (the trainer's evaluation).
     make_env(task, setting=, seed=, **kw): environment factory (default ``equimanip.envs.make``;
     must be picklable when workers > 1).
 
-    Returns ``{"policy", "task", "seed_offset", "settings": {name: {"episodes", "successes",
-    "success_rate", "ci_low", "ci_high", "mean_steps", "results": [per episode]}}, ...}``.
+    A run directory whose data.json names another task (not ``multi``) is refused unless
+    ``allow_other_task``; the results record ``trained_task`` and ``other_task`` either way
+    (``run_info``'s task, the caller's own statement, is recorded, not enforced).
+
+    Failures stop the evaluation within seconds, never hang it: a worker that dies (segfault,
+    out-of-memory kill), raises, or spends more than ``episode_timeout`` seconds on one episode
+    (more than max(episode_timeout, 300 s) on its start-up) raises ``EvaluationError`` naming
+    the episode (task, setting, seed); the episodes that finished are in its ``results``,
+    marked ``"partial": True`` and written to ``results.partial.{json,md,png}`` in out_dir (a
+    complete earlier ``results.json`` stays). An episode that raises with workers=1 does the
+    same. ``episode_timeout`` runs the episodes in worker processes even for workers=1.
+
+    Returns ``{"policy", "task", "trained_task", "other_task", "partial", "failure",
+    "seed_offset", "settings": {name: {"episodes", "successes", "success_rate", "ci_low",
+    "ci_high", "mean_steps", "results": [per episode]}}, ...}``.
     """
-    policy, info = load_for_eval(policy_or_run)
-    info = {**(run_info or {}), **info}
-    task = task or info.get("task")
-    if not task:
-        raise ValueError("evaluate: task is required (the run does not name one)")
+    _check_numbers(episodes, workers, seed_offset, gifs, max_steps, n_points, episode_timeout)
     settings = tuple(settings)
     if not settings:
         raise ValueError("evaluate: settings is empty")
-    if episodes < 1:
-        raise ValueError(f"evaluate: episodes={episodes} must be >= 1")
-    if workers < 1:
-        raise ValueError(f"evaluate: workers={workers} must be >= 1")
-    if seed_offset < 0:
-        raise ValueError(f"evaluate: seed_offset={seed_offset} must be >= 0")
+    own_info = {} if isinstance(policy_or_run, nn.Module) else read_run_info(policy_or_run)
+    info = {**(run_info or {}), **own_info}
+    task = task or info.get("task")
+    if not task:
+        raise ValueError("evaluate: task is required (the run does not name one)")
+    _check_task(task, own_info, allow_other_task)
     if make_env is None:
         from equimanip.envs import SETTINGS, TASKS
 
@@ -230,6 +316,7 @@ def evaluate(
         bad = [s for s in settings if s not in SETTINGS]
         if bad:
             raise ValueError(f"evaluate: settings {bad} are not in {SETTINGS}")
+    policy, _ = load_for_eval(policy_or_run)
     env_kwargs = env_kwargs_for(policy, info, n_points) if make_env is None else {}
     out = Path(out_dir) if out_dir is not None else None
     jobs = []
@@ -240,36 +327,57 @@ def evaluate(
 
     t0 = time.perf_counter()
     per_setting: dict[str, list[dict]] = {s: [] for s in settings}
+    failure: dict[str, Any] | None = None
+    cause: BaseException | None = None
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(jobs), desc=f"eval {task}", unit="ep")
+
+    def record(setting: str, result: dict) -> None:
+        per_setting[setting].append(result)
+        if bar is not None:
+            bar.update(1)
+
+    in_processes = workers > 1 or episode_timeout is not None
     if not isinstance(policy_or_run, nn.Module):
         source: Any = policy_or_run  # each worker loads it
-    elif workers == 1:
+    elif not in_processes:
         source = policy  # in place, on its device (e.g. the trainer's EMA copy on a GPU)
     else:
         source = copy.deepcopy(policy).cpu()  # pickled to the workers
     init = (source, task, make_env, env_kwargs, max_steps)
     try:
-        if workers == 1:
+        if not in_processes:
             _init_worker(*init, None)
-            for job in jobs:
-                s, r = _run_job(job)
-                per_setting[s].append(r)
-                if bar is not None:
-                    bar.update(1)
-            _close_envs()
+            try:
+                for job in jobs:
+                    try:
+                        record(*_run_job(job))
+                    except Exception as err:
+                        failure = _failure(task, job, f"{type(err).__name__}: {err}")
+                        cause = err
+                        break
+            finally:
+                _close_envs()
         else:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(
-                min(workers, len(jobs)), initializer=_init_worker, initargs=(*init, 1)
-            ) as pool:
-                for s, r in pool.imap_unordered(_run_job, jobs):
-                    per_setting[s].append(r)
-                    if bar is not None:
-                        bar.update(1)
+            try:
+                run_in_workers(
+                    jobs,
+                    _run_job,
+                    processes=workers,
+                    initializer=_init_worker,
+                    initargs=(*init, 1),
+                    timeout=episode_timeout,
+                    startup_timeout=None
+                    if episode_timeout is None
+                    else max(episode_timeout, WORKER_STARTUP_TIMEOUT_S),
+                    on_result=lambda job, out: record(*out),
+                )
+            except WorkerFailed as err:
+                failure = _failure(task, err.job, err.reason)
+                cause = err.__cause__ or err
     finally:
         if bar is not None:
             bar.close()
@@ -278,25 +386,35 @@ def evaluate(
         "policy": getattr(getattr(policy, "config", None), "name", type(policy).__name__),
         "run": None if isinstance(policy_or_run, nn.Module) else str(policy_or_run),
         "task": task,
+        "trained_task": info.get("task"),
+        "other_task": bool(info.get("task")) and info.get("task") not in (task, "multi"),
+        "partial": failure is not None,
+        "failure": failure,
         "seed_offset": seed_offset,
         "episodes_per_setting": episodes,
         "workers": workers,
         "seconds": time.perf_counter() - t0,
-        "settings": {},
+        "settings": {s: _summary(per_setting[s]) for s in settings},
     }
-    for s in settings:
-        rs = sorted(per_setting[s], key=lambda r: r["seed"])
-        k = sum(r["success"] for r in rs)
-        lo, hi = wilson_interval(k, len(rs))
-        results["settings"][s] = {
-            "episodes": len(rs),
-            "successes": k,
-            "success_rate": k / len(rs),
-            "ci_low": lo,
-            "ci_high": hi,
-            "mean_steps": float(np.mean([r["steps"] for r in rs])),
-            "results": rs,
-        }
     if out is not None:
         results["files"] = {k: str(v) for k, v in write_report(results, out).items()}
+    if failure is not None:
+        done = sum(r["episodes"] for r in results["settings"].values())
+        where = f"; written to {results['files']['json']}" if out is not None else ""
+        at = (
+            f"at episode task={task!r}, setting={failure['setting']!r}, seed={failure['seed']}"
+            if failure["seed"] is not None
+            else f"while a worker was starting up (task={task!r})"
+        )
+        raise EvaluationError(
+            f"evaluation stopped {at}: {failure['reason']}. {done} of {len(jobs)} episodes "
+            f"finished (partial results{where})",
+            episode=failure,
+            results=results,
+        ) from cause
     return results
+
+
+def _failure(task: str, job: tuple[str, int, str | None] | None, reason: str) -> dict[str, Any]:
+    setting, seed = (job[0], job[1]) if job is not None else (None, None)  # None: start-up
+    return {"task": task, "setting": setting, "seed": seed, "reason": reason}

@@ -3,7 +3,10 @@
     equimanip eval --run runs/dp3 --task pick_place --settings canonical,se3,sim3 --episodes 20
 
 Writes ``results.json``, ``results.md`` and ``success_rate.png`` to ``--out`` (default
-``<run>/eval/<task>``) and prints the table.
+``<run>/eval/<task>``) and prints the table. A task other than the run's own (its data.json) is
+refused without ``--allow-other-task``. An evaluation that stops at a failed episode (a worker
+that died, raised or timed out) writes what finished to ``results.partial.*``, prints that
+partial table and fails with an error naming the episode.
 """
 
 from __future__ import annotations
@@ -12,7 +15,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from ._evaluate import EVAL_SEED_OFFSET, evaluate, load_for_eval
+from ._errors import EvaluationError
+from ._evaluate import EVAL_SEED_OFFSET, evaluate, read_run_info
 from ._report import markdown_table
 
 __all__ = ["Args", "main"]
@@ -26,7 +30,10 @@ class Args:
     (default: the run's training task); settings: comma-separated (canonical, se3, sim3);
     episodes: per setting; seed_offset: first evaluation seed (disjoint from demonstration
     seeds, which start at 0); workers: parallel processes; out: report directory; gifs: record
-    the first N episodes of each setting; max_steps: cap episode length (default: the task's).
+    the first N episodes of each setting; max_steps: cap episode length (default: the task's);
+    n_points: cloud size (default: the run's); allow_other_task: evaluate on a task other than
+    the run's own (recorded in the results); episode_timeout: seconds one episode may take
+    before its worker is killed and the evaluation fails (runs episodes in worker processes).
     """
 
     run: Path
@@ -39,35 +46,51 @@ class Args:
     gifs: int = 0
     max_steps: int | None = None
     n_points: int | None = None
+    allow_other_task: bool = False
+    episode_timeout: float | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
         self.run = Path(self.run)
         if not [s for s in self.settings.split(",") if s.strip()]:
             raise ValueError(f"settings={self.settings!r} names no setting")
+        for name, low in (("episodes", 1), ("workers", 1), ("seed_offset", 0), ("gifs", 0)):
+            if getattr(self, name) < low:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
+        for name in ("max_steps", "n_points"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1 (or unset)")
+        if self.episode_timeout is not None and not self.episode_timeout > 0:
+            raise ValueError(f"episode_timeout={self.episode_timeout} must be > 0 (or unset)")
 
 
 def main(args: Args) -> int:
-    """Evaluate and print the markdown table; returns 0."""
+    """Evaluate and print the markdown table; returns 0. A partial evaluation prints its table
+    and raises ``EvaluationError``."""
     settings = tuple(s.strip() for s in args.settings.split(",") if s.strip())
-    _, info = load_for_eval(args.run)
-    task = args.task or info.get("task")
+    task = args.task or read_run_info(args.run).get("task")
     if not task:
         raise ValueError(f"task is required: run {str(args.run)!r} does not name its task")
     out = args.out if args.out is not None else args.run / "eval" / task
-    res = evaluate(
-        args.run,
-        task,
-        settings=settings,
-        episodes=args.episodes,
-        seed_offset=args.seed_offset,
-        workers=args.workers,
-        out_dir=out,
-        gifs=args.gifs,
-        max_steps=args.max_steps,
-        n_points=args.n_points,
-        progress=args.progress,
-    )
+    try:
+        res = evaluate(
+            args.run,
+            task,
+            settings=settings,
+            episodes=args.episodes,
+            seed_offset=args.seed_offset,
+            workers=args.workers,
+            out_dir=out,
+            gifs=args.gifs,
+            max_steps=args.max_steps,
+            n_points=args.n_points,
+            allow_other_task=args.allow_other_task,
+            episode_timeout=args.episode_timeout,
+            progress=args.progress,
+        )
+    except EvaluationError as err:
+        print(markdown_table(err.results))  # what finished, marked PARTIAL
+        raise
     print(markdown_table(res))
     print(
         f"eval: wrote {res['files']['json']}, {res['files']['table']}, "
