@@ -175,19 +175,23 @@ def build_policy_config(
 
 def _make_eval_fn(args: Args, task: str, data_info: dict):
     # The trainer is below the evaluator in the layer order: it only receives this callable.
-    from equimanip.eval import evaluate
+    from equimanip.eval import EvaluationError, evaluate
 
     def eval_fn(policy, step):
-        res = evaluate(
-            policy,
-            task,
-            settings=args.eval_settings,
-            episodes=args.eval_episodes,
-            workers=args.eval_workers,
-            run_info=data_info,  # observe the clouds of the store (size, table, gripper)
-            progress=False,
-            out_dir=args.out / "evals" / f"step_{step:08d}",
-        )
+        try:
+            res = evaluate(
+                policy,
+                task,
+                settings=args.eval_settings,
+                episodes=args.eval_episodes,
+                workers=args.eval_workers,
+                run_info=data_info,  # observe the clouds of the store (size, table, gripper)
+                progress=False,
+                out_dir=args.out / "evals" / f"step_{step:08d}",
+            )
+        except EvaluationError as err:  # a crashed rollout must not end a long training
+            print(f"equimanip train: evaluation at step {step} failed: {err}", file=sys.stderr)
+            return {}
         return {f"{s}/success": r["success_rate"] for s, r in res["settings"].items()}
 
     return eval_fn
