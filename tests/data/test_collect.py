@@ -180,19 +180,23 @@ def test_failed_episodes_are_never_written(tmp_path: Path, monkeypatch) -> None:
     assert ReplayStore.open(out2).attrs["seeds"] == [0, 2]
 
 
-@pytest.mark.parametrize("where", ["collecting", "writing", "swapping"])
-def test_interrupted_append_leaves_store_intact(tmp_path: Path, monkeypatch, where) -> None:
+@pytest.mark.parametrize("where", ["collecting", "writing", "committing"])
+def test_interrupted_append_keeps_every_committed_episode(
+    tmp_path: Path, monkeypatch, where
+) -> None:
+    """The old episodes are never touched; new ones are kept iff they were committed."""
     from equimanip.data import store as store_mod
 
     monkeypatch.setattr(collect_mod, "collect_episode", _fake_episode)
     out = tmp_path / "s.zarr"
     assert main(_args(out, episodes=2)) == 0
-    files = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    before = ReplayStore.open(out)
+    old = {k: before[k].copy() for k in before.keys()}
 
     class Crash(Exception):
         pass
 
-    if where == "collecting":
+    if where == "collecting":  # seed 4 is committed, seed 6 crashes during its rollout
 
         def crash_episode(env, seed, *, noise=0.0, perturb=0.0):
             if seed >= 6:
@@ -200,29 +204,41 @@ def test_interrupted_append_leaves_store_intact(tmp_path: Path, monkeypatch, whe
             return _fake_episode(env, seed)
 
         monkeypatch.setattr(collect_mod, "collect_episode", crash_episode)
-    elif where == "writing":
-        real = store_mod._write_dir
+    elif where == "writing":  # the first new episode's data rows are half written
+        real = zarr.Array.__setitem__
 
-        def crash_write(path, data, *a):
-            real(path, {k: v for k, v in list(data.items())[:1]}, *a)  # half of the arrays
-            raise Crash("simulated crash while writing the new store")
+        def crash_write(self, *a):
+            if self.path == "data/agent_pos":
+                raise Crash("simulated crash while writing the new episode's rows")
+            return real(self, *a)
 
-        monkeypatch.setattr(store_mod, "_write_dir", crash_write)
-    else:
+        monkeypatch.setattr(zarr.Array, "__setitem__", crash_write)
+    else:  # everything written, the commit rename not done
 
-        def crash_swap(tmp, dst):
-            raise Crash("simulated crash before the rename swap")
+        def crash_commit(src, dst):
+            if dst.parent.name == "episode_ends" and dst.name == ".zarray":
+                raise Crash("simulated crash before the commit")
+            return real_rename(src, dst)
 
-        monkeypatch.setattr(store_mod, "replace_dir", crash_swap)
+        real_rename = store_mod._rename
+        monkeypatch.setattr(store_mod, "_rename", crash_commit)
     with pytest.raises(Crash):
         main(_args(out, episodes=3, append=True))
     monkeypatch.undo()
-    now = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
-    assert now.keys() == files.keys()
-    for k in files:
-        assert now[k] == files[k], k
     st = ReplayStore.open(out)
-    assert st.n_episodes == 2 and st.attrs["seeds"] == [0, 2]
+    n_new = 1 if where == "collecting" else 0
+    assert st.n_episodes == 2 + n_new
+    assert st.attrs["seeds"][: st.n_episodes] == [0, 2, 4][: st.n_episodes]
+    for k, v in old.items():
+        np.testing.assert_array_equal(st[k][: before.n_steps], v)
+    if n_new:
+        np.testing.assert_array_equal(st.episode(2)["action"], np.full((3, 10), 4, np.float32))
+    # a later append goes on from what is committed (uncommitted seeds are tried again)
+    monkeypatch.setattr(collect_mod, "collect_episode", _fake_episode)
+    assert main(_args(out, episodes=1, append=True, max_attempts_factor=10)) == 0
+    st = ReplayStore.open(out)
+    assert st.n_episodes == 3 + n_new and len(st.attrs["seeds"]) == st.n_episodes
+    assert st.attrs["seeds"] == [0, 2, 4, 6][: st.n_episodes]
 
 
 def test_bad_inputs(tmp_path: Path, store2: Path) -> None:
@@ -230,12 +246,12 @@ def test_bad_inputs(tmp_path: Path, store2: Path) -> None:
         main(_args(tmp_path / "x.zarr", task="no_such_task"))
     with pytest.raises(ValueError, match="setting must be one of"):
         main(_args(tmp_path / "x.zarr", setting="se4"))
-    with pytest.raises(ValueError, match="episodes must be >= 1"):
+    with pytest.raises(ValueError, match=r"episodes must be in \[1, 1000000\], got episodes=0"):
         _args(tmp_path / "x.zarr", episodes=0)
     with pytest.raises(ValueError, match="noise"):
         _args(tmp_path / "x.zarr", noise=-1.0)
     with pytest.raises(ValueError, match="perturb"):
         _args(tmp_path / "x.zarr", perturb=-0.01)
-    with pytest.raises(ValueError, match="exists; pass append"):
+    with pytest.raises(ValueError, match="exists and is not empty; nothing was changed"):
         main(_args(store2))
     assert not (tmp_path / "x.zarr").exists()

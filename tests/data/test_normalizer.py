@@ -117,3 +117,25 @@ def test_isotropic_normalization_is_rotation_equivariant_and_per_axis_is_not():
         assert_equivariant(
             lambda v: v / per_axis.to(v.dtype), (y,), Vector(), Vector(), group="so3"
         )
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
+@pytest.mark.parametrize("key", ["point_cloud", "agent_pos", "action"])
+def test_fit_refuses_non_finite_data_naming_the_key(key, bad):
+    """An inf in a point cloud used to pass fit and end as `loss is nan at step 1`."""
+    store = make_synthetic_store(None, n_episodes=2, episode_len=8, n_points=16)
+    arrays = {k: torch.from_numpy(store[k].copy()) for k in ("point_cloud", "agent_pos", "action")}
+    arrays[key].view(-1)[5] = bad
+    n = Normalizer({"point_cloud": 3, "agent_pos": 13, "action": 10})
+    word = "NaN" if bad != bad else "inf"
+    with pytest.raises(ValueError, match=rf"Normalizer.fit: {word} in data for key {key!r}"):
+        n.fit(arrays)
+    assert not n.get_stats()  # nothing half-fitted
+
+
+def test_normalize_refuses_inf_naming_the_key():
+    n, _ = _fitted()
+    bad = torch.zeros(2, 16, 10)
+    bad[0, 1, 2] = float("inf")
+    with pytest.raises(ValueError, match=r"inf in batch key 'action'"):
+        n.normalize("action", bad)

@@ -52,10 +52,14 @@ def test_layout_is_diffusion_policy_zarr_v2(tmp_path):
 
 
 def test_foreign_store_without_optional_meta(tmp_path):
-    # a store as diffusion_policy writes it: only data/* and meta/episode_ends
+    # a store as diffusion_policy writes it: only data/* and meta/episode_ends, every chunk
+    # written (zarr 2's default; zarr 3 needs write_empty_chunks=True for the zeros)
     root = zarr.open_group(str(tmp_path / "dp.zarr"), mode="w", zarr_format=2)
-    root.require_group("data").create_array("action", data=np.zeros((5, 10), np.float32))
-    root.require_group("meta").create_array("episode_ends", data=np.array([2, 5]))
+    every = {"write_empty_chunks": True}
+    root.require_group("data").create_array(
+        "action", data=np.zeros((5, 10), np.float32), config=every
+    )
+    root.require_group("meta").create_array("episode_ends", data=np.array([2, 5]), config=every)
     s = ReplayStore.open(tmp_path / "dp.zarr")
     assert s.n_episodes == 2 and s.instructions is None and s.attrs == {}
     np.testing.assert_array_equal(s.episode_lengths, [2, 3])
@@ -121,21 +125,56 @@ def test_append_mismatch_leaves_store_intact(tmp_path):
     np.testing.assert_array_equal(ReplayStore.open(path)["action"], before)
 
 
-def test_interrupted_append_never_damages_existing(tmp_path, monkeypatch):
-    path = write_store(tmp_path / "d.zarr", _episodes(2))
-    before = ReplayStore.open(path)["action"].copy()
+@pytest.mark.parametrize("where", ["data", "attrs", "meta chunks", "commit"])
+def test_interrupted_append_never_damages_existing(tmp_path, monkeypatch, where):
+    """An append interrupted at each of its steps leaves exactly the old episodes readable."""
+    path = write_store(tmp_path / "d.zarr", _episodes(2), {"instructions": ["a", "b"]})
+    before = ReplayStore.open(path)
+    old = {k: before[k].copy() for k in before.keys()}
+    real_rename = store_mod._rename
 
     def crash(*args, **kwargs):
         raise KeyboardInterrupt("simulated interruption during the write")
 
-    monkeypatch.setattr(store_mod, "replace_dir", crash)
+    if where == "data":  # after the first array's new rows
+        real = zarr.Array.__setitem__
+        calls = []
+
+        def crash_second(self, *a):
+            calls.append(1)
+            if len(calls) > 1:
+                crash()
+            return real(self, *a)
+
+        monkeypatch.setattr(zarr.Array, "__setitem__", crash_second)
+    elif where == "attrs":
+        monkeypatch.setattr(store_mod, "write_text_atomic", crash)
+    else:  # "meta chunks": after moving the first chunk file; "commit": before the last rename
+
+        def crash_at(src, dst):
+            if where == "meta chunks" and dst.name != ".zarray":
+                real_rename(src, dst)
+                crash()
+            if where == "commit" and dst.parent.name == "episode_ends" and dst.name == ".zarray":
+                crash()
+            real_rename(src, dst)
+
+        monkeypatch.setattr(store_mod, "_rename", crash_at)
+    new = _episodes(1, seed=5)
     with pytest.raises(KeyboardInterrupt):
-        write_store(path, _episodes(1, seed=5), append=True)
+        write_store(path, new, {"instructions": ["a longer instruction"], "x": 1}, append=True)
     monkeypatch.undo()
     s = ReplayStore.open(path)
-    assert s.n_episodes == 2
-    np.testing.assert_array_equal(s["action"], before)
-    assert [p.name for p in tmp_path.iterdir()] == ["d.zarr"]  # temp removed
+    assert s.n_episodes == 2 and s.instructions == ["a", "b"]
+    for k, v in old.items():
+        np.testing.assert_array_equal(s[k], v)
+    # the next append overwrites what the interrupted one left past the end
+    write_store(path, new, {"instructions": ["c"]}, append=True)
+    s = ReplayStore.open(path)
+    assert s.n_episodes == 3 and s.instructions == ["a", "b", "c"]
+    np.testing.assert_array_equal(s.episode(2)["action"], new[0]["action"])
+    np.testing.assert_array_equal(s["agent_pos"][: before.n_steps], old["agent_pos"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.zarr"]  # temporaries removed
 
 
 def test_crash_between_renames_is_recovered(tmp_path):

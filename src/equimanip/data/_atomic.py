@@ -55,3 +55,16 @@ def replace_dir(tmp: str | os.PathLike, dst: str | os.PathLike) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.rename(tmp, dst)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Replace the file ``path`` by ``text`` in one rename: a reader sees the old or the new
+    content, never a part (the temporary file is removed if the write fails)."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}{_TMP}{uuid.uuid4().hex[:8]}")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

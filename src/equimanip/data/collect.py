@@ -20,14 +20,21 @@ Store written (see equimanip.data.store; zarr_format=2; world frame, metres):
     meta/attrs.json  task, setting, per-episode seeds / tasks / settings / scene transforms
                      (4x4), keyframe names, n_points, noise, equimanip version
 
-Step t holds the observation before action t. The store is built in a temporary directory and
-swapped in by renames; ``append`` builds old + new episodes in the temporary directory (the old
-ones are never modified in place), so an interruption at any point leaves the store as it was.
+Step t holds the observation before action t.
+
+Each successful episode is written as soon as it ends (the first creates the store atomically,
+each later one is appended in place, see ``equimanip.data.store.append_episodes``): a collect
+killed at any moment leaves a valid store holding every episode it had completed, never a part
+of one. ``--resume`` continues such a store: the same data settings (refused, naming the field,
+if one differs), the next seed after its last episode, until it holds ``episodes`` episodes.
+``--append`` adds ``episodes`` more episodes to a store (other settings or tasks allowed; seeds
+already in it are skipped). Without either, an existing non-empty ``--out`` is refused.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 import sys
 import time
 from dataclasses import dataclass
@@ -44,10 +51,11 @@ class Args:
 
     task: str  # task name (see equimanip.envs.TASKS)
     setting: str = "canonical"  # canonical | se3 | sim3
-    episodes: int = 10  # successful episodes to keep
+    episodes: int = 10  # successful episodes to keep (with resume: the store's total)
     out: Path = Path("demos.zarr")  # store path (*.zarr)
     seed: int = 0  # first episode seed (then seed+1, ...)
     append: bool = False  # add to an existing store (seeds already in it are skipped)
+    resume: bool = False  # continue an interrupted collect into out (same settings, next seed)
     noise: float = 0.0  # expert waypoint noise (canonical metres)
     # DART: std (canonical metres) of a smooth offset on the executed action during the expert's
     # free-space approach; the stored action stays the expert's (it steers back to its path)
@@ -65,18 +73,45 @@ class Args:
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes=}")
-        if self.noise < 0:
-            raise ValueError(f"noise must be >= 0, got {self.noise=}")
-        if not self.perturb >= 0:
-            raise ValueError(f"perturb must be >= 0, got {self.perturb=}")
-        if self.max_attempts_factor < 1.0:
-            raise ValueError(f"max_attempts_factor must be >= 1, got {self.max_attempts_factor=}")
-        if self.n_points < 1:
-            raise ValueError(f"n_points must be >= 1, got {self.n_points=}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed=}")
+        for field, lo, hi in _INT_RANGES:  # then plain Python numbers: they go into JSON attrs
+            _check_int(field, getattr(self, field), lo, hi)
+            setattr(self, field, int(getattr(self, field)))
+        for field, lo, hi in _FLOAT_RANGES:
+            _check_float(field, getattr(self, field), lo, hi)
+            setattr(self, field, float(getattr(self, field)))
+        if self.append and self.resume:
+            raise ValueError(
+                "append=True and resume=True: pass one (--resume continues an interrupted "
+                "collect with its settings, --append adds episodes to a store)"
+            )
+
+
+# (field, lowest, highest) of each numeric argument; limits of the simulator (n_points,
+# start_noise) are checked in main against the environment's own constants
+_MAX_SEED = 2**31 - 1
+_INT_RANGES = (("episodes", 1, 1_000_000), ("seed", 0, _MAX_SEED), ("n_points", 1, None))
+_FLOAT_RANGES = (
+    ("noise", 0.0, 1.0),  # canonical metres: a std over 1 m exceeds the 0.9 m workspace
+    ("perturb", 0.0, 1.0),
+    ("start_noise", 0.0, None),
+    ("max_attempts_factor", 1.0, 1000.0),
+)
+
+
+def _check_int(field: str, value, lo: int, hi: int | None) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{field} must be an integer, got {field}={value!r}")
+    if value < lo or (hi is not None and value > hi):
+        bound = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise ValueError(f"{field} must be {bound}, got {field}={value!r}")
+
+
+def _check_float(field: str, value, lo: float, hi: float | None) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{field} must be a number, got {field}={value!r}")
+    if not math.isfinite(value) or value < lo or (hi is not None and value > hi):
+        bound = f"finite and >= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise ValueError(f"{field} must be {bound}, got {field}={value!r}")
 
 
 _PER_EPISODE = ("seeds", "tasks", "settings", "scene_transforms", "keyframe_names")
@@ -98,6 +133,21 @@ def _check_task_setting(task: str, setting: str) -> None:
         raise ValueError(f"task must be one of {sorted(TASKS)}, got {task!r}")
     if setting not in SETTINGS:
         raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
+
+
+def _check_env_limits(args: Args) -> None:
+    """The simulator's own limits, checked before anything is collected or written."""
+    from ..envs.base import MAX_START_NOISE
+    from ..envs.sensors import PointCloudConfig
+
+    most = PointCloudConfig().max_candidates  # FPS picks n_points among at most this many
+    if args.n_points > most:
+        raise ValueError(f"n_points must be in [1, {most}], got n_points={args.n_points}")
+    if args.start_noise > MAX_START_NOISE:
+        raise ValueError(
+            f"start_noise must be in [0, {MAX_START_NOISE}] (canonical m), "
+            f"got start_noise={args.start_noise!r}"
+        )
 
 
 # the observation keys an episode records (those the env returns), besides "action"
@@ -150,8 +200,24 @@ def collect_episode(
     return arrays, info
 
 
-def _check_append_matches(old, args: Args) -> None:
-    """Refuse (before collecting anything) to append episodes whose layout would differ from
+# the settings that make the collected data what it is; a resumed collect must match them all
+_DATA_SETTINGS = (
+    "task",
+    "setting",
+    "seed",
+    "noise",
+    "perturb",
+    "start_noise",
+    "n_points",
+    "table_points",
+    "gripper_points",
+    "point_rgb",
+    "wrist_rgb",
+)
+
+
+def _check_append_matches(old, args: Args, mode: str = "append") -> None:
+    """Refuse (before collecting anything) to add episodes whose layout would differ from
     the store's: cloud size, table points, wrist images, or keys from an older collector."""
     attrs = old.attrs
     for field, value in (
@@ -162,44 +228,131 @@ def _check_append_matches(old, args: Args) -> None:
     ):
         if field in attrs and attrs[field] != value:
             raise ValueError(
-                f"append: {field}={value!r} but {str(args.out)!r} was collected with "
+                f"{mode}: {field}={value!r} but {str(args.out)!r} was collected with "
                 f"{field}={attrs[field]!r}; pass --{field.replace('_', '-')} to match"
             )
     optional = {"wrist_rgb": args.wrist_rgb, "point_rgb": args.point_rgb}
     expected = {k for k in RECORDED_OBS_KEYS if optional.get(k, True)} | {"action"}
     if set(old.keys()) != expected:
         raise ValueError(
-            f"append: {str(args.out)!r} has keys {old.keys()}, new episodes would have "
+            f"{mode}: {str(args.out)!r} has keys {old.keys()}, new episodes would have "
             f"{sorted(expected)} (another --wrist-rgb / --point-rgb, or a store from an older "
             "collector): collect into a new store"
         )
+    for name in ("instructions", "keyframes"):
+        if getattr(old, "keyframes_global" if name == "keyframes" else name) is None:
+            raise ValueError(
+                f"{mode}: {str(args.out)!r} has no meta/{name} (not written by equimanip "
+                "collect): collect into a new store"
+            )
+
+
+def _check_resume_matches(old, args: Args) -> None:
+    """A resumed collect continues the store's own collect: every data setting must match."""
+    attrs = old.attrs
+    for field in ("task", "setting"):
+        if attrs.get(field) in (None, "multi"):
+            raise ValueError(
+                f"resume: {str(args.out)!r} has {field}={attrs.get(field)!r} (not one collect "
+                "of one task and setting): use --append to add episodes to it"
+            )
+    for field in _DATA_SETTINGS:
+        if field in attrs and attrs[field] != getattr(args, field):
+            raise ValueError(
+                f"resume: {field}={getattr(args, field)!r} but {str(args.out)!r} was collected "
+                f"with {field}={attrs[field]!r}: pass {_flag(field, attrs[field])} to continue "
+                "it, or collect into another --out"
+            )
+    _check_append_matches(old, args, mode="resume")
+
+
+def _flag(field: str, value) -> str:
+    """The command-line flag that sets ``field`` to ``value``."""
+    name = field.replace("_", "-")
+    if isinstance(value, bool):
+        return f"--{name}" if value else f"--no-{name}"
+    return f"--{name} {value}"
+
+
+def _episode_lists(old) -> dict[str, list]:
+    """The per-episode attrs of a store, one entry per committed episode: an interrupted append
+    may have written the attrs of an episode it did not commit; a foreign store has none."""
+    n = old.n_episodes if old is not None else 0
+    attrs = old.attrs if old is not None else {}
+    out = {}
+    for key in _PER_EPISODE:
+        values = list(attrs.get(key, []))
+        out[key] = values[:n] if len(values) >= n else [None] * n
+    return out
+
+
+def _is_finite(arrays: dict) -> bool:
+    return all(np.isfinite(v).all() for v in arrays.values() if v.dtype.kind == "f")
+
+
+def _attrs(args: Args, lists: dict[str, list]) -> dict:
+    tasks, settings = lists["tasks"], lists["settings"]
+    return {
+        "task": args.task if set(tasks) == {args.task} else "multi",
+        "setting": args.setting if set(settings) == {args.setting} else "multi",
+        **lists,
+        "seed": args.seed,
+        "n_points": args.n_points,
+        "table_points": args.table_points,
+        "gripper_points": args.gripper_points,
+        "point_rgb": args.point_rgb,
+        "wrist_rgb": args.wrist_rgb,
+        "noise": args.noise,
+        "perturb": args.perturb,
+        "start_noise": args.start_noise,
+        "control_hz": 10,
+        "step_convention": "step t holds the observation before action t",
+        "keyframe_convention": "global step t whose action a_t reaches an expert waypoint",
+        "equimanip_version": _version(),
+    }
 
 
 def main(args: Args) -> int:
-    """Run the collection; returns 0 when ``args.episodes`` episodes were written, else 1."""
+    """Run the collection; returns 0 when the episodes asked for were written, else 1.
+
+    Each successful episode is in the store as soon as it ends (see the module docstring).
+    """
     from ..envs import make
-    from .store import ReplayStore, write_store
+    from ._atomic import recover_dir
+    from .store import ReplayStore, append_episodes, write_store
 
     _check_task_setting(args.task, args.setting)
+    _check_env_limits(args)
     out = args.out
-    old_attrs: dict = {}
-    n_old = 0
-    if out.exists() and not args.append:
-        raise ValueError(f"out={str(out)!r} exists; pass append=True (--append) to add to it")
-    if args.append and out.exists():
-        old = ReplayStore.open(out)
-        n_old = old.n_episodes
-        old_attrs = dict(old.attrs)
-        _check_append_matches(old, args)
-        for key in _PER_EPISODE:  # stores not written by collect: pad their per-episode lists
-            if len(old_attrs.get(key, [])) != n_old:
-                old_attrs[key] = [None] * n_old
-    done_seeds = {
-        (tk, st, sd)
-        for tk, st, sd in zip(
-            old_attrs.get("tasks", []), old_attrs.get("settings", []), old_attrs.get("seeds", [])
+    recover_dir(out)  # an interrupted swap: the store is put back before it is looked at
+    has_data = out.exists() and (not out.is_dir() or any(out.iterdir()))
+    if has_data and not (args.append or args.resume):
+        raise ValueError(
+            f"out={str(out)!r} exists and is not empty; nothing was changed: pass --resume to "
+            "continue the collect that made it (same settings), --append to add episodes "
+            "to it, or choose another --out"
         )
-    }
+    old = ReplayStore.open(out) if has_data else None  # refuses a damaged store
+    n_old = 0 if old is None else old.n_episodes
+    max_attempts = int(math.ceil(args.episodes * args.max_attempts_factor))
+    lists = _episode_lists(old)
+    attempts, seed, wanted = 0, args.seed, args.episodes
+    if old is not None and args.resume:
+        _check_resume_matches(old, args)
+        wanted = args.episodes - n_old
+        mine = [
+            sd
+            for tk, st, sd in zip(lists["tasks"], lists["settings"], lists["seeds"])
+            if (tk, st) == (args.task, args.setting) and sd is not None
+        ]
+        seed = max(mine) + 1 if mine else args.seed
+        attempts = max(0, seed - args.seed)  # the seeds an uninterrupted run tried so far
+        if wanted <= 0:
+            print(f"collect: {str(out)!r} already holds {n_old} episodes", file=sys.stderr)
+            return 0
+    elif old is not None:
+        _check_append_matches(old, args)
+    done_seeds = set(zip(lists["tasks"], lists["settings"], lists["seeds"]))
     obs_mode = "full" if args.wrist_rgb else "pc"
     env = make(
         args.task,
@@ -212,82 +365,71 @@ def main(args: Args) -> int:
         point_rgb=args.point_rgb,
         start_noise=args.start_noise,
     )
-    max_attempts = int(math.ceil(args.episodes * args.max_attempts_factor))
-    episodes, infos, seeds = [], [], []
     bar = None
     if args.progress:
         from tqdm import tqdm
 
         bar = tqdm(
-            total=args.episodes,
+            total=wanted,
             desc=f"collect {args.task}/{args.setting}",
             unit="ep",
             file=sys.stderr,
         )
     t0 = time.perf_counter()
-    attempts, seed = 0, args.seed
+    kept = steps = failed = 0
     try:
-        while len(episodes) < args.episodes and attempts < max_attempts:
+        while kept < wanted and attempts < max_attempts:
             if (args.task, args.setting, seed) in done_seeds:
                 seed += 1
                 continue
             attempts += 1
             res = collect_episode(env, seed, noise=args.noise, perturb=args.perturb)
-            if res is not None:
-                episodes.append(res[0])
-                infos.append(res[1])
-                seeds.append(seed)
+            if res is not None and not _is_finite(res[0]):
+                print(f"collect: seed {seed} gave a NaN / inf value; not kept", file=sys.stderr)
+                res = None
+            if res is None:
+                failed += 1
+            else:
+                arrays, info = res
+                for key, value in (
+                    ("seeds", seed),
+                    ("tasks", args.task),
+                    ("settings", args.setting),
+                    ("scene_transforms", info["transform"]),
+                    ("keyframe_names", info["keyframe_names"]),
+                ):
+                    lists[key].append(value)
+                meta = {
+                    "instructions": [info["instruction"]],
+                    "keyframes": [info["keyframes"]],
+                    "attrs": _attrs(args, lists),
+                }
+                if old is None and kept == 0:
+                    write_store(out, [arrays], meta)  # a new store, swapped in whole
+                else:
+                    append_episodes(out, [arrays], meta)  # committed by one rename
+                kept += 1
+                steps += len(arrays["action"])
                 if bar is not None:
                     bar.update(1)
             if bar is not None:
-                bar.set_postfix(attempts=attempts, failed=attempts - len(episodes))
+                bar.set_postfix(attempts=attempts, failed=failed)
             seed += 1
     finally:
         if bar is not None:
             bar.close()
         env.close()
-    if not episodes:
+    if kept == 0:
         print(
             f"collect: no successful episode in {attempts} attempts; nothing written",
             file=sys.stderr,
         )
         return 1
-    tasks = list(old_attrs.get("tasks", [])) + [args.task] * len(episodes)
-    settings = list(old_attrs.get("settings", [])) + [args.setting] * len(episodes)
-    attrs = {
-        "task": args.task if len(set(tasks)) == 1 else "multi",
-        "setting": args.setting if len(set(settings)) == 1 else "multi",
-        "seeds": list(old_attrs.get("seeds", [])) + seeds,
-        "tasks": tasks,
-        "settings": settings,
-        "scene_transforms": list(old_attrs.get("scene_transforms", []))
-        + [i["transform"] for i in infos],
-        "keyframe_names": list(old_attrs.get("keyframe_names", []))
-        + [i["keyframe_names"] for i in infos],
-        "n_points": args.n_points,
-        "table_points": args.table_points,
-        "gripper_points": args.gripper_points,
-        "point_rgb": args.point_rgb,
-        "noise": args.noise,
-        "perturb": args.perturb,
-        "start_noise": args.start_noise,
-        "control_hz": 10,
-        "step_convention": "step t holds the observation before action t",
-        "keyframe_convention": "global step t whose action a_t reaches an expert waypoint",
-        "equimanip_version": _version(),
-    }
-    meta = {
-        "instructions": [i["instruction"] for i in infos],
-        "keyframes": [i["keyframes"] for i in infos],
-        "attrs": attrs,
-    }
-    write_store(out, episodes, meta, append=args.append)
-    steps = sum(len(e["action"]) for e in episodes)
     dt = time.perf_counter() - t0
     print(
-        f"collect: wrote {len(episodes)} episodes ({steps} steps) of {args.task}/{args.setting} "
-        f"to {str(out)!r} (store now has {n_old + len(episodes)} episodes; {attempts} "
-        f"attempts, {attempts - len(episodes)} failed; {dt:.1f} s)",
+        f"collect: wrote {kept} episodes ({steps} steps) of {args.task}/{args.setting} "
+        f"to {str(out)!r} (store now has {n_old + kept} episodes; {attempts} attempts in all, "
+        f"{failed} failed now; {dt:.1f} s)",
         file=sys.stderr,
     )
-    return 0 if len(episodes) == args.episodes else 1
+    return 0 if kept == wanted else 1

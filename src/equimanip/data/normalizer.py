@@ -105,7 +105,12 @@ class Normalizer(nn.Module):
     @torch.no_grad()
     def fit(self, arrays: Mapping[str, Any], keys: Sequence[str] | None = None) -> Normalizer:
         """Fit statistics from ``{key: array (..., D)}`` (numpy or torch), for ``keys``
-        (default: every key of the layout). A missing key raises ValueError."""
+        (default: every key of the layout).
+
+        Raises ValueError naming the key for a missing key, a wrong last dimension, no samples,
+        or a NaN / inf value; then no statistic is changed (every key is checked first).
+        """
+        fitted = {}
         for key in self.layouts if keys is None else keys:
             lay = self._layout(key)
             if key not in arrays:
@@ -122,28 +127,42 @@ class Normalizer(nn.Module):
             x = x[:, : self.dim(key)]
             if x.shape[0] == 0:
                 raise ValueError(f"Normalizer.fit: key {key!r} has no samples")
-            if torch.isnan(x).any():
-                raise ValueError(f"Normalizer.fit: NaN in data for key {key!r}")
-            off = getattr(self, _buf(key, "offset")).to(torch.float64).clone()
-            sc = getattr(self, _buf(key, "scale")).to(torch.float64).clone()
-            i = 0
-            for kind, width in lay:
-                seg = x[:, i : i + width]
-                if kind == "point":
-                    c = (seg.amin(0) + seg.amax(0)) / 2
-                    r = (seg - c).norm(dim=-1).max()
-                    off[i : i + 3], sc[i : i + 3] = c, r if r > _EPS else 1.0
-                elif kind == "vector":
-                    r = seg.norm(dim=-1).max()
-                    off[i : i + 3], sc[i : i + 3] = 0.0, r if r > _EPS else 1.0
-                elif kind == "scalar":
-                    lo, hi = seg.amin(0), seg.amax(0)
-                    half = (hi - lo) / 2
-                    off[i : i + width] = (hi + lo) / 2
-                    sc[i : i + width] = torch.where(half > _EPS, half, torch.ones_like(half))
-                i += width
+            # an inf passes a NaN check and turns the scale (max distance) into inf: every
+            # normalized value is then 0 or NaN, and training fails at step 1 far from the cause
+            bad = ~torch.isfinite(x)
+            if bad.any():
+                row = int(bad.any(-1).nonzero()[0, 0])
+                word = "NaN" if torch.isnan(x[row]).any() else "inf"
+                raise ValueError(
+                    f"Normalizer.fit: {word} in data for key {key!r} (sample {row} of "
+                    f"{x.shape[0]}, flattened over the leading dimensions)"
+                )
+            fitted[key] = self._fit_key(lay, x, key)
+        for key, (off, sc) in fitted.items():
             self._set(key, off, sc)
         return self
+
+    def _fit_key(self, lay: Layout, x: Tensor, key: str) -> tuple[Tensor, Tensor]:
+        """(offset, scale), each (D,) float64, of finite samples ``x`` (s, D) for ``key``."""
+        off = getattr(self, _buf(key, "offset")).to(torch.float64).clone()
+        sc = getattr(self, _buf(key, "scale")).to(torch.float64).clone()
+        i = 0
+        for kind, width in lay:
+            seg = x[:, i : i + width]
+            if kind == "point":
+                c = (seg.amin(0) + seg.amax(0)) / 2
+                r = (seg - c).norm(dim=-1).max()
+                off[i : i + 3], sc[i : i + 3] = c, r if r > _EPS else 1.0
+            elif kind == "vector":
+                r = seg.norm(dim=-1).max()
+                off[i : i + 3], sc[i : i + 3] = 0.0, r if r > _EPS else 1.0
+            elif kind == "scalar":
+                lo, hi = seg.amin(0), seg.amax(0)
+                half = (hi - lo) / 2
+                off[i : i + width] = (hi + lo) / 2
+                sc[i : i + width] = torch.where(half > _EPS, half, torch.ones_like(half))
+            i += width
+        return off, sc
 
     def get_stats(self) -> dict[str, dict[str, Tensor]]:
         """``{key: {"offset": (D,), "scale": (D,)}}`` (copies)."""
@@ -190,12 +209,15 @@ class Normalizer(nn.Module):
 
     # ---------------------------------------------------------------- maps
     def normalize(self, key: str, x: Tensor) -> Tensor:
-        """``(..., D)`` raw -> normalized (float). NaN in ``x`` raises ValueError naming ``key``."""
+        """``(..., D)`` raw -> normalized (float). NaN or inf in ``x`` raises ValueError naming
+        ``key``."""
         off, sc = self._stats(key, x)
         # data-dependent checks are skipped while torch.compile traces (each would split the
         # graph); the trainer re-runs a batch whose loss is not finite eagerly, where they run
-        if not torch.compiler.is_compiling() and torch.isnan(x).any():
-            raise ValueError(f"NaN in batch key {key!r}")
+        if not torch.compiler.is_compiling() and x.is_floating_point():
+            if not torch.isfinite(x).all():
+                word = "NaN" if torch.isnan(x).any() else "inf"
+                raise ValueError(f"{word} in batch key {key!r}")
         return (x.to(off.dtype) - off) / sc
 
     def unnormalize(self, key: str, x: Tensor) -> Tensor:
