@@ -81,25 +81,25 @@ def main(args: Args) -> int:
             shutil.rmtree(p, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
 
-    if demos.exists():
-        _say(f"1/3 collect: {demos} exists, skipped")
-    else:
-        _say(f"1/3 collect: {args.demos} canonical {args.task} demonstrations -> {demos}")
-        rc = collect.main(
-            collect.Args(
-                task=args.task,
-                setting="canonical",
-                episodes=args.demos,
-                out=demos,
-                n_points=args.n_points,
-                table_points=False,  # objects + gripper: what dp3 learns from fastest here
-                wrist_rgb=False,
-                progress=args.progress,
-            )
+    # always through --resume: a complete store is kept as it is, and one a killed demo left
+    # half-collected is finished (a store that merely exists may hold fewer demonstrations)
+    _say(f"1/3 collect: {args.demos} canonical {args.task} demonstrations -> {demos}")
+    rc = collect.main(
+        collect.Args(
+            task=args.task,
+            setting="canonical",
+            episodes=args.demos,
+            out=demos,
+            n_points=args.n_points,
+            table_points=False,  # objects + gripper: what dp3 learns from fastest here
+            wrist_rgb=False,
+            progress=args.progress,
+            resume=True,
         )
-        if rc != 0:
-            _say("collect kept fewer episodes than asked; stopping")
-            return rc
+    )
+    if rc != 0:
+        _say("collect kept fewer episodes than asked; stopping")
+        return rc
 
     if (run / "policy" / "config.json").is_file():
         _say(f"2/3 train: {run / 'policy'} exists, skipped")

@@ -2,7 +2,7 @@
 
 from .dataset import KeyframeDataset, SequenceDataset, split_episodes
 from .normalizer import KINDS, Normalizer, default_layout
-from .store import ReplayStore, write_store
+from .store import ReplayStore, StoreError, append_episodes, write_store
 from .synthetic import make_synthetic_episodes, make_synthetic_store
 
 __all__ = [
@@ -11,6 +11,8 @@ __all__ = [
     "Normalizer",
     "ReplayStore",
     "SequenceDataset",
+    "StoreError",
+    "append_episodes",
     "default_layout",
     "make_synthetic_episodes",
     "make_synthetic_store",
