@@ -19,9 +19,11 @@ from .base import (
     save_policy,
 )
 from .controller import ChunkedController
+from .keyframe_controller import KeyframeController
 
 __all__ = [
     "ChunkedController",
+    "KeyframeController",
     "Policy",
     "PolicyConfig",
     "config_class",

@@ -1,5 +1,5 @@
 """Components shared by policy families: step embedding, temporal U-Net, diffusion schedulers,
-the rectified-flow sampler, observation and image encoders and the diffusion head."""
+the rectified-flow sampler, observation, image and language encoders and the diffusion head."""
 
 from .diffusion import DiffusionSampler, SchedulerConfig
 from .embedding import SinusoidalEmbedding, sinusoidal_embedding
@@ -7,9 +7,22 @@ from .encoders import ObsEncoderConfig, ObservationEncoder, PointMLPEncoder, Sta
 from .flow import FlowConfig, FlowSampler
 from .head import DiffusionHead
 from .image import ImageEncoder, ImageEncoderConfig, ResNet18Trunk, crop_images
+from .language import (
+    ENCODERS,
+    MINILM_DIM,
+    LanguageConditioner,
+    LanguageConfig,
+    LanguageTable,
+    MiniLMTokenEncoder,
+    build_language,
+    minilm_available,
+    resolve_language_encoder,
+)
 from .unet1d import ConditionalUnet1D, UNetConfig
 
 __all__ = [
+    "ENCODERS",
+    "MINILM_DIM",
     "ConditionalUnet1D",
     "DiffusionHead",
     "DiffusionSampler",
@@ -17,6 +30,10 @@ __all__ = [
     "FlowSampler",
     "ImageEncoder",
     "ImageEncoderConfig",
+    "LanguageConditioner",
+    "LanguageConfig",
+    "LanguageTable",
+    "MiniLMTokenEncoder",
     "ObsEncoderConfig",
     "ObservationEncoder",
     "PointMLPEncoder",
@@ -25,6 +42,9 @@ __all__ = [
     "SinusoidalEmbedding",
     "StateEncoder",
     "UNetConfig",
+    "build_language",
     "crop_images",
+    "minilm_available",
+    "resolve_language_encoder",
     "sinusoidal_embedding",
 ]
