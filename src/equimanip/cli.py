@@ -31,6 +31,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("equimanip.data.collect", "run a scripted expert, write demos to a zarr store"),
     "render": ("equimanip.envs.render", "GIF of an expert rollout"),
     "train": ("equimanip.commands.train", "train a registered policy on a zarr store"),
+    "import": (
+        "equimanip.commands.dataset_import",
+        "a LeRobot v3 / robomimic / zarr dataset -> a zarr store",
+    ),
+    "export": ("equimanip.commands.dataset_export", "a zarr store -> a LeRobot v3.0 dataset"),
     "eval": ("equimanip.eval.cli", "evaluate a run under canonical / se3 / sim3"),
     "demo": (
         "equimanip.commands.demo",
