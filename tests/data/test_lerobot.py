@@ -1,0 +1,334 @@
+"""LeRobot v3.0 export / import: the exact round trip, the layout LeRobot's reader expects, a
+foreign dataset's mapping, and the refusals (video, v2, damaged or inconsistent files)."""
+
+import io
+import json
+import shutil
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from PIL import Image
+
+from equimanip.commands import dataset_export, dataset_import
+from equimanip.commands.dataset import ImportLeRobot
+from equimanip.data import ReplayStore, make_synthetic_episodes, write_store
+from equimanip.data.lerobot import export_lerobot, read_lerobot
+
+
+def _episodes():
+    """Three episodes with every key the layout knows, two instructions, keyframes, attrs."""
+    eps, meta = make_synthetic_episodes(3, 12, 16, rgb=True, wrist_rgb=(6, 5), seed=3)
+    rng = np.random.default_rng(0)
+    for ep in eps:
+        ep["point_rgb"] = ep["point_cloud"][..., 3:].copy()
+        ep["state"] = rng.standard_normal((len(ep["action"]), 7)).astype(np.float32)
+    meta["instructions"] = ["pick up the box", "lift the red box", "pick up the box"]
+    meta["attrs"] = {"task": "synthetic_pick", "seed": 3, "control_hz": 10, "nested": {"a": [1]}}
+    return eps, meta
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lerobot")
+    eps, meta = _episodes()
+    store = ReplayStore.open(write_store(root / "demos.zarr", eps, meta))
+    out = export_lerobot(store, root / "demos_lerobot")
+    return store, out
+
+
+def _assert_same_store(a: ReplayStore, b: ReplayStore) -> None:
+    assert a.keys() == b.keys()
+    for k in a.keys():
+        assert a[k].dtype == b[k].dtype, k
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    np.testing.assert_array_equal(a.episode_ends, b.episode_ends)
+    assert a.instructions == b.instructions
+    np.testing.assert_array_equal(a.keyframes_global, b.keyframes_global)
+    assert a.attrs == b.attrs
+
+
+def test_round_trip_loses_nothing(exported, tmp_path):
+    store, out = exported
+    episodes, meta = read_lerobot(out)
+    back = ReplayStore.open(write_store(tmp_path / "back.zarr", episodes, meta))
+    _assert_same_store(store, back)
+
+
+def test_layout_is_lerobot_v3(exported):
+    store, out = exported
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0"
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (3, 36, 2)
+    assert info["fps"] == 10 and info["splits"] == {"train": "0:3"}
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    ft = info["features"]
+    assert ft["observation.state"]["shape"] == [13] and ft["action"]["shape"] == [10]
+    assert ft["observation.point_cloud"] == {
+        "dtype": "float32",
+        "shape": [16, 6],
+        "names": ["points", "channels"],
+    }
+    assert ft["observation.images.wrist"]["dtype"] == "image"
+    assert ft["observation.images.wrist"]["shape"] == [6, 5, 3]
+    assert ft["observation.gravity"]["shape"] == [3]
+    assert ft["observation.environment_state"]["shape"] == [7]
+    for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert ft[k]["shape"] == [1]
+
+    data = pq.read_table(out / info["data_path"].format(chunk_index=0, file_index=0))
+    assert data.num_rows == 36
+    assert pa.types.is_fixed_size_list(data.schema.field("observation.point_cloud").type)
+    wrist = data.column("observation.images.wrist").combine_chunks()
+    frame = np.asarray(Image.open(io.BytesIO(wrist.field("bytes")[13].as_py())))
+    np.testing.assert_array_equal(frame, store["wrist_rgb"][13])  # PNG: lossless
+    np.testing.assert_array_equal(data.column("index").to_numpy(), np.arange(36))
+    np.testing.assert_allclose(data.column("timestamp").to_numpy()[12:14], [0.0, 0.1], atol=1e-7)
+
+    eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    assert eps["episode_index"] == [0, 1, 2] and eps["length"] == [12, 12, 12]
+    assert eps["dataset_from_index"] == [0, 12, 24] and eps["dataset_to_index"] == [12, 24, 36]
+    assert eps["tasks"] == [["pick up the box"], ["lift the red box"], ["pick up the box"]]
+    assert eps["data/file_index"] == [0, 0, 0]
+    assert np.asarray(eps["stats/observation.state/mean"][1]).shape == (13,)
+
+    tasks = pq.read_table(out / "meta/tasks.parquet")
+    assert tasks.to_pydict() == {
+        "task_index": [0, 1],
+        "task": ["pick up the box", "lift the red box"],
+    }
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+    np.testing.assert_array_equal(data.column("task_index").to_numpy()[11:13], [0, 1])
+
+    stats = json.loads((out / "meta/stats.json").read_text())
+    np.testing.assert_allclose(stats["action"]["mean"], store["action"].mean(0), atol=1e-6)
+    np.testing.assert_allclose(stats["action"]["std"], store["action"].std(0), atol=1e-6)
+    assert np.asarray(stats["observation.images.wrist"]["mean"]).shape == (3, 1, 1)
+    assert stats["index"]["count"] == [36]
+
+
+def test_cli_export_import_then_train(exported, tmp_path):
+    """The commands end to end, and a store that came in this way trains as it is."""
+    from equimanip.commands.train import Args as TrainArgs
+    from equimanip.commands.train import main as train
+    from equimanip.policies import load_policy
+
+    store, _ = exported
+    tyro = pytest.importorskip("tyro")
+    out = tmp_path / "lr"
+    args = tyro.cli(dataset_export.Args, args=["lerobot", str(store.path), "--out", str(out)])
+    assert dataset_export.main(args) == 0
+    back = tmp_path / "back.zarr"
+    args = tyro.cli(dataset_import.Args, args=["lerobot", str(out), "--out", str(back)])
+    assert dataset_import.main(args) == 0
+    _assert_same_store(store, ReplayStore.open(back))
+    run = tmp_path / "run"
+    tiny = dict(preset="tiny", set=("horizon=8", "n_action_steps=4"), batch_size=4, warmup=1)
+    assert (
+        train(
+            TrainArgs(
+                policy="dp3", data=back, out=run, steps=2, device="cpu", progress=False, **tiny
+            )
+        )
+        == 0
+    )
+    assert load_policy(run / "policy").config.name == "dp3"
+
+
+def _foreign(root, *, action_dim=10, video=False, version="v3.0", two_tasks=False):
+    """A small LeRobot-written-like dataset (no meta/equimanip.json): state 13, action, a camera."""
+    rng = np.random.default_rng(1)
+    lengths = [5, 4]
+    n = sum(lengths)
+    state = rng.standard_normal((n, 13)).astype(np.float32)
+    action = rng.standard_normal((n, action_dim)).astype(np.float32)
+    img = rng.integers(0, 256, (n, 4, 3, 3), dtype=np.uint8)
+    ep = np.repeat([0, 1], lengths)
+    frame = np.concatenate([np.arange(k) for k in lengths])
+    task = ep.copy()
+    if two_tasks:
+        task[1] = 1
+    png = []
+    for f in img:
+        buf = io.BytesIO()
+        Image.fromarray(f).save(buf, format="PNG")
+        png.append(buf.getvalue())
+    cols = {
+        "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(state.reshape(-1)), 13),
+        "action": pa.FixedSizeListArray.from_arrays(pa.array(action.reshape(-1)), action_dim),
+        "observation.images.top": pa.StructArray.from_arrays(
+            [pa.array(png, pa.binary()), pa.array([None] * n, pa.string())], ["bytes", "path"]
+        ),
+        "timestamp": pa.array((frame / 30).astype(np.float32)),
+        "frame_index": pa.array(frame),
+        "episode_index": pa.array(ep),
+        "index": pa.array(np.arange(n)),
+        "task_index": pa.array(task),
+    }
+    (root / "data/chunk-000").mkdir(parents=True)
+    (root / "meta/episodes/chunk-000").mkdir(parents=True)
+    pq.write_table(pa.table(cols), root / "data/chunk-000/file-000.parquet")
+    features = {
+        "observation.state": {"dtype": "float32", "shape": [13], "names": None},
+        "action": {"dtype": "float32", "shape": [action_dim], "names": None},
+        "observation.images.top": {
+            "dtype": "image",
+            "shape": [4, 3, 3],
+            "names": ["height", "width", "channels"],
+        },
+    }
+    if video:
+        features["observation.images.front"] = {"dtype": "video", "shape": [4, 3, 3]}
+    for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        features[k] = {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1]}
+    info = {
+        "codebase_version": version,
+        "fps": 30,
+        "total_episodes": 2,
+        "total_frames": n,
+        "robot_type": "so100",
+        "features": features,
+    }
+    (root / "meta/info.json").write_text(json.dumps(info))
+    pq.write_table(
+        pa.table({"episode_index": [0, 1], "length": lengths, "tasks": [["push"], ["pull"]]}),
+        root / "meta/episodes/chunk-000/file-000.parquet",
+    )
+    pq.write_table(
+        pa.table({"task_index": [0, 1], "task": ["push the block", "pull the block"]}),
+        root / "meta/tasks.parquet",
+    )
+    return state, action, img
+
+
+def test_foreign_dataset_default_mapping(tmp_path):
+    state, action, img = _foreign(tmp_path / "lr")
+    episodes, meta = read_lerobot(tmp_path / "lr", gravity=np.float32([0, 0, -1]))
+    assert [sorted(e) for e in episodes] == [["action", "agent_pos", "gravity", "top_rgb"]] * 2
+    np.testing.assert_array_equal(np.concatenate([e["agent_pos"] for e in episodes]), state)
+    np.testing.assert_array_equal(np.concatenate([e["action"] for e in episodes]), action)
+    np.testing.assert_array_equal(episodes[1]["top_rgb"], img[5:])
+    np.testing.assert_array_equal(episodes[0]["gravity"], np.tile([0, 0, -1], (5, 1)))
+    assert meta["instructions"] == ["push the block", "pull the block"]
+    assert meta["attrs"]["control_hz"] == 30 and meta["attrs"]["source"] == "lerobot"
+
+
+def test_foreign_action_layout_refused(tmp_path):
+    _foreign(tmp_path / "lr", action_dim=6)
+    tyro = pytest.importorskip("tyro")
+    args = tyro.cli(
+        dataset_import.Args,
+        args=["lerobot", str(tmp_path / "lr"), "--out", str(tmp_path / "s.zarr")],
+    )
+    with pytest.raises(
+        ValueError, match=r"key 'action' is float32\(6,\).*equimanip's 'action' is \(10,\)"
+    ):
+        dataset_import.main(args)
+    assert not (tmp_path / "s.zarr").exists()
+
+
+def test_video_feature_refused_unless_dropped(tmp_path):
+    _foreign(tmp_path / "lr", video=True)
+    with pytest.raises(ValueError, match=r"'observation.images.front' is stored as video.*--drop"):
+        read_lerobot(tmp_path / "lr")
+    episodes, _ = read_lerobot(tmp_path / "lr", drop=["observation.images.front"])
+    assert "front_rgb" not in episodes[0]
+
+
+def test_version_2_refused(tmp_path):
+    _foreign(tmp_path / "lr", version="v2.1")
+    with pytest.raises(ValueError, match=r"codebase_version='v2.1'.*v3"):
+        read_lerobot(tmp_path / "lr")
+
+
+def test_episode_with_two_tasks_refused(tmp_path):
+    _foreign(tmp_path / "lr", two_tasks=True)
+    with pytest.raises(ValueError, match=r"episode 0 has 2 tasks .*one instruction per episode"):
+        read_lerobot(tmp_path / "lr")
+
+
+def test_truncated_or_missing_data_refused(exported, tmp_path):
+    _, out = exported
+    lr = tmp_path / "lr"
+    shutil.copytree(out, lr)
+    data = lr / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(data)
+    pq.write_table(table.slice(0, 30), data)  # the last episode loses 6 frames
+    with pytest.raises(ValueError, match=r"total_frames=36 but the data files hold 30 frames"):
+        read_lerobot(lr)
+    info = json.loads((lr / "meta/info.json").read_text())
+    info["total_frames"] = 30
+    (lr / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(
+        ValueError, match=r"episode 2 has 6 frames but meta/episodes says length 12"
+    ):
+        read_lerobot(lr)
+    data.write_bytes(b"not parquet")
+    with pytest.raises(ValueError, match=r"data/chunk-000/file-000.parquet cannot be read"):
+        read_lerobot(lr)
+
+
+def test_existing_out_is_kept(exported, tmp_path):
+    store, out = exported
+    target = tmp_path / "lr"
+    export_lerobot(store, target)
+    before = (target / "meta/info.json").read_text()
+    with pytest.raises(ValueError, match="already exists: pass --overwrite"):
+        export_lerobot(store, target)
+    export_lerobot(store, target, overwrite=True, fps=20)
+    assert json.loads((target / "meta/info.json").read_text())["fps"] == 20
+    assert before != (target / "meta/info.json").read_text()
+    assert [p.name for p in tmp_path.iterdir()] == ["lr"]  # no temporary directory left
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(ValueError, match="is not a LeRobot dataset: refusing to replace it"):
+        export_lerobot(store, other, overwrite=True)
+    assert (other / "keep.txt").read_text() == "mine"
+    with pytest.raises(ValueError, match="is not a zarr store: refusing"):
+        dataset_import.main(ImportLeRobot(src=out, out=other, overwrite=True))
+
+
+def test_fractional_fps_refused(exported, tmp_path):
+    store, _ = exported
+    with pytest.raises(ValueError, match=r"fps=12.5.*integer"):
+        export_lerobot(store, tmp_path / "lr", fps=12.5)
+    assert not (tmp_path / "lr").exists()
+
+
+def test_plain_store_round_trip_over_several_files(tmp_path):
+    """No instructions, keyframes or images; scalar and bool keys; small data files: the
+    episodes go to files 0, 1, 2."""
+    eps, _ = make_synthetic_episodes(3, 10, 16, seed=2)
+    for i, ep in enumerate(eps):
+        ep["reward"] = np.linspace(0, 1, 10, dtype=np.float32) * i  # (T,)
+        ep["success"] = (np.arange(10) > 7)[:, None]  # (T, 1) bool
+    store = ReplayStore.open(write_store(tmp_path / "s.zarr", eps, {"attrs": {"task": "t"}}))
+    out = export_lerobot(store, tmp_path / "lr", data_file_mb=0.001)
+    files = sorted(p.name for p in (out / "data/chunk-000").iterdir())
+    assert files == ["file-000.parquet", "file-001.parquet", "file-002.parquet"]
+    table = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    assert table["data/file_index"] == [0, 1, 2] and table["tasks"] == [["t"]] * 3
+    episodes, meta = read_lerobot(out)
+    back = ReplayStore.open(write_store(tmp_path / "back.zarr", episodes, meta))
+    assert back.instructions is None and back.keyframes_global is None
+    assert back.keys() == store.keys()
+    for k in store.keys():
+        assert back[k].dtype == store[k].dtype and back[k].shape == store[k].shape, k
+        np.testing.assert_array_equal(back[k], store[k])
+    assert back.attrs == store.attrs
+
+
+def test_nan_in_foreign_data_named(tmp_path):
+    _foreign(tmp_path / "lr")
+    data = tmp_path / "lr/data/chunk-000/file-000.parquet"
+    table = pq.read_table(data)
+    state = table.column("observation.state").combine_chunks().flatten().to_numpy().copy()
+    state[6 * 13 + 2] = np.nan  # episode 1, frame 1
+    column = pa.FixedSizeListArray.from_arrays(pa.array(state), 13)
+    pq.write_table(table.set_column(0, "observation.state", column), data)
+    args = ImportLeRobot(src=tmp_path / "lr", out=tmp_path / "s.zarr")
+    with pytest.raises(ValueError, match=r"data/agent_pos holds NaN at episode 1, step 1"):
+        dataset_import.main(args)
+    assert not (tmp_path / "s.zarr").exists()
