@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "export": ("equimanip.commands.dataset_export", "a zarr store -> a LeRobot v3.0 dataset"),
     "eval": ("equimanip.eval.cli", "evaluate a run under canonical / se3 / sim3"),
+    "serve": ("equimanip.serve.cli", "serve a run to robots over websockets (msgpack + numpy)"),
     "demo": (
         "equimanip.commands.demo",
         "the main job: collect, train dp3, evaluate, print the table",

@@ -59,11 +59,23 @@ def read_run_info(run: str | os.PathLike) -> dict:
     )
 
 
-def load_for_eval(policy_or_run: nn.Module | str | os.PathLike) -> tuple[nn.Module, dict]:
+def _is_handle(policy_or_run: Any) -> bool:
+    """A policy that runs elsewhere (``equimanip.serve.RemotePolicy``): not a module, not a
+    path, but ``config``, ``info`` and ``make_controller(seed)``."""
+    return not isinstance(policy_or_run, (nn.Module, str, os.PathLike)) and hasattr(
+        policy_or_run, "make_controller"
+    )
+
+
+def load_for_eval(policy_or_run: Any) -> tuple[Any, dict]:
     """A policy object, a saved policy directory (``config.json``), or a run directory (its
-    ``policy/``) -> (policy in eval mode on CPU, info about the run: ``data.json`` if any)."""
+    ``policy/``) -> (policy in eval mode on CPU, info about the run: ``data.json`` if any).
+    A remote policy (``equimanip.serve.RemotePolicy``) is returned as it is, with its
+    ``info`` (the served run's data.json settings)."""
     if isinstance(policy_or_run, nn.Module):
         return policy_or_run.eval(), {}
+    if _is_handle(policy_or_run):
+        return policy_or_run, dict(getattr(policy_or_run, "info", None) or {})
     info = read_run_info(policy_or_run)
     path = Path(policy_or_run)
     if (path / "policy" / "config.json").is_file():
@@ -161,7 +173,7 @@ def _init_worker(
         torch.set_num_threads(threads)
     if make_env is None:
         from equimanip.envs import make as make_env
-    pol = load_for_eval(policy)[0] if not isinstance(policy, nn.Module) else policy.eval()
+    pol = load_for_eval(policy)[0]  # a path loads here; a remote policy connects on first use
     _STATE.clear()
     _STATE.update(
         policy=pol,
@@ -251,7 +263,7 @@ def _summary(rs: list[dict]) -> dict[str, Any]:
 
 
 def evaluate(
-    policy_or_run: nn.Module | str | os.PathLike,
+    policy_or_run: Any,
     task: str | None = None,
     settings: Sequence[str] = ("canonical",),
     episodes: int = 20,
@@ -270,8 +282,12 @@ def evaluate(
 ) -> dict[str, Any]:
     """Roll out a policy for ``episodes`` episodes in each setting; success with Wilson 95% CIs.
 
-    policy_or_run: a Policy, a saved policy directory, or a training run directory (its EMA
-    ``policy/``; the run's ``data.json`` supplies ``task`` and ``n_points`` when not given).
+    policy_or_run: a Policy, a saved policy directory, a training run directory (its EMA
+    ``policy/``; the run's ``data.json`` supplies ``task`` and ``n_points`` when not given),
+    or a policy behind a server, ``equimanip.serve.RemotePolicy("ws://HOST:PORT")``: the
+    episodes run through the server (the served run's data settings stand for data.json;
+    each worker opens its own connection; each episode's reset sends its seed, so results
+    match local evaluation seed for seed).
     Episode ``i`` of every setting uses env seed ``seed_offset + i`` (demonstrations use seeds
     from 0, so the default offset 10 000 keeps them disjoint; the same scene variation is then
     seen in every setting, under that setting's transform). workers > 1: that many spawned
@@ -302,7 +318,12 @@ def evaluate(
     settings = tuple(settings)
     if not settings:
         raise ValueError("evaluate: settings is empty")
-    own_info = {} if isinstance(policy_or_run, nn.Module) else read_run_info(policy_or_run)
+    if isinstance(policy_or_run, nn.Module):
+        own_info: dict = {}
+    elif _is_handle(policy_or_run):
+        own_info = load_for_eval(policy_or_run)[1]
+    else:
+        own_info = read_run_info(policy_or_run)
     info = {**(run_info or {}), **own_info}
     task = task or info.get("task")
     if not task:

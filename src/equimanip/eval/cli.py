@@ -1,12 +1,19 @@
 """``equimanip eval``: roll out a trained run (or a saved policy) in the benchmark settings.
 
     equimanip eval --run runs/dp3 --task pick_place --settings canonical,se3,sim3 --episodes 20
+    equimanip eval --remote ws://127.0.0.1:8765 --out runs/dp3/eval_remote --episodes 20
 
 Writes ``results.json``, ``results.md`` and ``success_rate.png`` to ``--out`` (default
 ``<run>/eval/<task>``) and prints the table. A task other than the run's own (its data.json) is
 refused without ``--allow-other-task``. An evaluation that stops at a failed episode (a worker
 that died, raised or timed out) writes what finished to ``results.partial.*``, prints that
 partial table and fails with an error naming the episode.
+
+``--remote ws://HOST:PORT`` (instead of ``--run``) evaluates the policy served there by
+``equimanip serve``: the episodes run through the server (each worker its own connection, the
+episode seed sent with each reset), so the network path is tested on the benchmark; the
+server's run supplies the task and the cloud settings. The token comes from
+``$EQUIMANIP_SERVE_TOKEN`` (or ``--token``).
 """
 
 from __future__ import annotations
@@ -34,9 +41,11 @@ class Args:
     n_points: cloud size (default: the run's); allow_other_task: evaluate on a task other than
     the run's own (recorded in the results); episode_timeout: seconds one episode may take
     before its worker is killed and the evaluation fails (runs episodes in worker processes).
+    remote: ws://HOST:PORT of an `equimanip serve` to evaluate instead of --run (needs --out);
+    token: the server's token (default $EQUIMANIP_SERVE_TOKEN).
     """
 
-    run: Path
+    run: Path | None = None
     task: str | None = None
     settings: str = "canonical,se3,sim3"
     episodes: int = 20
@@ -49,9 +58,22 @@ class Args:
     allow_other_task: bool = False
     episode_timeout: float | None = None
     progress: bool = True
+    remote: str | None = None
+    token: str | None = None
 
     def __post_init__(self) -> None:
-        self.run = Path(self.run)
+        if (self.run is None) == (self.remote is None):
+            raise ValueError(
+                "give exactly one of --run DIR (a local run) and --remote ws://HOST:PORT "
+                f"(a served policy); got run={self.run}, remote={self.remote!r}"
+            )
+        if self.remote is not None:
+            if not self.remote.startswith(("ws://", "wss://")):
+                raise ValueError(f"remote={self.remote!r} must be a URL ws://HOST:PORT")
+            if self.out is None:
+                raise ValueError("--remote needs --out DIR (there is no run directory to write to)")
+        else:
+            self.run = Path(self.run)
         if not [s for s in self.settings.split(",") if s.strip()]:
             raise ValueError(f"settings={self.settings!r} names no setting")
         for name, low in (("episodes", 1), ("workers", 1), ("seed_offset", 0), ("gifs", 0)):
@@ -67,14 +89,23 @@ class Args:
 def main(args: Args) -> int:
     """Evaluate and print the markdown table; returns 0. A partial evaluation prints its table
     and raises ``EvaluationError``."""
+    if args.remote is not None:
+        from equimanip.serve import RemotePolicy
+
+        with RemotePolicy(args.remote, args.token) as remote:
+            return _main(args, remote, remote.info.get("task"), f"server {args.remote}")
+    return _main(args, args.run, read_run_info(args.run).get("task"), f"run {str(args.run)!r}")
+
+
+def _main(args: Args, source: object, own_task: str | None, what: str) -> int:
     settings = tuple(s.strip() for s in args.settings.split(",") if s.strip())
-    task = args.task or read_run_info(args.run).get("task")
+    task = args.task or own_task
     if not task:
-        raise ValueError(f"task is required: run {str(args.run)!r} does not name its task")
+        raise ValueError(f"task is required: {what} does not name its task")
     out = args.out if args.out is not None else args.run / "eval" / task
     try:
         res = evaluate(
-            args.run,
+            source,
             task,
             settings=settings,
             episodes=args.episodes,

@@ -1,0 +1,284 @@
+"""Latency and throughput of the policy server against local inference, in one run.
+
+    python -m equimanip.serve.bench                    # dp3 "cpu" preset, 1024 points, 8 clients
+    python -m equimanip.serve.bench --run runs/dp3 --clients 8 --seconds 20
+
+Each request is one ``infer`` (an observation window -> a sampled chunk: one call of the
+policy), so local and remote rows time the same work: ``local`` calls ``predict_action`` in
+this process; ``remote`` rows send the window over loopback to an ``equimanip serve`` started
+in a subprocess (``--in-process``: a thread of this one) with the same torch threads, from 1
+client and from ``--clients`` clients at once (each its own connection and thread). Latency
+is per request as the caller sees it; throughput is requests per second of wall clock. Without
+``--run``, an untrained policy of ``--policy`` / ``--preset`` is saved to a temporary run (the
+time per call does not depend on the weights).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Args", "bench", "main"]
+
+
+@dataclass(kw_only=True)
+class Args:
+    """Time the policy server against local inference (one run, same machine).
+
+    Example: python -m equimanip.serve.bench --clients 8 --seconds 10
+
+    run: a run to serve (default: an untrained --policy at --preset, saved to a temporary
+    run); clients: concurrent connections of the last row; seconds: per row; threads: torch
+    threads, locally and in the server (default: the server's, half the cores, at most 4);
+    n_points: cloud size of the observations; in_process: serve from a thread of this
+    process instead of a subprocess; json: print the rows as JSON.
+    """
+
+    run: Path | None = None
+    policy: str = "dp3"
+    preset: str = "cpu"
+    clients: int = 8
+    seconds: float = 10.0
+    threads: int | None = None
+    n_points: int = 1024
+    in_process: bool = False
+    json: bool = False
+
+    def __post_init__(self) -> None:
+        if self.clients < 1:
+            raise ValueError(f"clients={self.clients} must be >= 1")
+        if not self.seconds > 0:
+            raise ValueError(f"seconds={self.seconds} must be > 0")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads={self.threads} must be >= 1 (or unset: the cores)")
+        if self.n_points < 1:
+            raise ValueError(f"n_points={self.n_points} must be >= 1")
+        if self.preset not in ("tiny", "cpu", "paper"):
+            raise ValueError(f"preset={self.preset!r} must be tiny, cpu or paper")
+
+
+def _save_untrained(root: Path, name: str, preset: str, n_points: int) -> Path:
+    import torch
+
+    from equimanip.data import make_synthetic_store
+    from equimanip.policies import config_class, make_policy, save_policy
+
+    cls = config_class(name)
+    cfg = cls.tiny() if preset == "tiny" else cls.cpu() if preset == "cpu" else cls()
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    policy.fit_normalizer(make_synthetic_store(None, n_episodes=2, episode_len=24,
+                                               n_points=n_points))  # fmt: skip
+    save_policy(policy, root / "policy")
+    (root / "data.json").write_text(json.dumps({"task": None, "n_points": n_points}))
+    return root
+
+
+def _window(meta: dict, n_points: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """A random observation window ``{key: (n_obs_steps, *frame)}`` of the metadata's shapes."""
+    rng = np.random.default_rng(seed)
+    t, out = meta["n_obs_steps"], {}
+    for k, s in meta["obs"].items():
+        dims = s["shape"] or [3]  # an image of free size: the benchmark's 84 px
+        shape = [t] + [n_points if d == "n" else 84 if isinstance(d, str) else d for d in dims]
+        if s["dtype"] == "uint8":
+            out[k] = rng.integers(0, 256, size=shape, dtype=np.uint8)
+        elif k == "point_rgb":
+            out[k] = rng.uniform(0, 1, size=shape).astype(np.float32)
+        else:
+            out[k] = (0.1 * rng.normal(size=shape)).astype(np.float32)
+    return out
+
+
+def _has_points(meta: dict) -> bool:
+    return any(isinstance(d, str) for s in meta["obs"].values() for d in (s["shape"] or ()))
+
+
+def _row(label: str, clients: int, latencies: list[float], wall: float) -> dict[str, Any]:
+    ms = 1e3 * np.asarray(latencies)
+    return {
+        "mode": label,
+        "clients": clients,
+        "requests": len(ms),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "throughput_per_s": len(ms) / wall,
+    }
+
+
+def _local(run: Path, window: dict, seconds: float) -> dict[str, Any]:
+    import torch
+
+    from equimanip.eval import load_for_eval
+
+    policy = load_for_eval(run)[0]
+    batch = {k: torch.from_numpy(v)[None] for k, v in window.items()}
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        policy.predict_action(batch, generator=gen)  # warm-up
+        lat, t0 = [], time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            t = time.perf_counter()
+            policy.predict_action(batch, generator=gen)
+            lat.append(time.perf_counter() - t)
+    return _row("local (in process)", 1, lat, time.perf_counter() - t0)
+
+
+def _remote(url: str, window: dict, clients: int, seconds: float) -> dict[str, Any]:
+    from .client import PolicyClient
+
+    conns = [PolicyClient(url) for _ in range(clients)]
+    for c in conns:
+        c.reset(seed=0)
+        c.infer(window)  # warm-up
+    lat: list[list[float]] = [[] for _ in range(clients)]
+    errors: list[BaseException] = []
+    start = threading.Barrier(clients + 1)
+    stop_at = [0.0]
+
+    def loop(i: int) -> None:
+        try:
+            start.wait()
+            while time.perf_counter() < stop_at[0]:
+                t = time.perf_counter()
+                conns[i].infer(window)
+                lat[i].append(time.perf_counter() - t)
+        except BaseException as err:  # reported in the caller's thread
+            errors.append(err)
+
+    threads = [threading.Thread(target=loop, args=(i,), daemon=True) for i in range(clients)]
+    for th in threads:
+        th.start()
+    stop_at[0] = time.perf_counter() + seconds
+    t0 = time.perf_counter()
+    start.wait()
+    for th in threads:
+        th.join()
+    wall = time.perf_counter() - t0
+    for c in conns:
+        c.close()
+    if errors:
+        raise errors[0]
+    return _row("remote (loopback)", clients, [x for xs in lat for x in xs], wall)
+
+
+@contextlib.contextmanager
+def _server(run: Path, threads: int, in_process: bool) -> Iterator[str]:
+    if in_process:
+        from .server import PolicyServer, serve_in_thread
+
+        with serve_in_thread(PolicyServer.from_run(run, threads=threads)) as url:
+            yield url
+        return
+    cmd = [sys.executable, "-m", "equimanip.serve.cli", "--run", str(run), "--port", "0",
+           "--threads", str(threads)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        for line in proc.stderr:  # its first line names the URL once it listens
+            lines.append(line)
+            if m := re.search(r"on (ws://\S+)", line):
+                break
+        else:
+            raise RuntimeError("the server did not start:\n" + "".join(lines))
+        threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep the pipe drained
+        yield m.group(1)
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def bench(
+    run: str | os.PathLike | None = None,
+    *,
+    policy: str = "dp3",
+    preset: str = "cpu",
+    clients: int = 8,
+    seconds: float = 10.0,
+    threads: int | None = None,
+    n_points: int = 1024,
+    in_process: bool = False,
+) -> dict[str, Any]:
+    """Rows ``{mode, clients, requests, p50_ms, p99_ms, throughput_per_s}`` for local
+    inference, 1 remote client and ``clients`` remote clients, plus the machine they ran on."""
+    import torch
+
+    from equimanip.eval import load_for_eval
+
+    from .server import default_threads
+
+    threads = threads or default_threads()
+    torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(run) if run is not None else _save_untrained(Path(tmp) / "run", policy,
+                                                                 preset, n_points)  # fmt: skip
+        from .server import PolicyServer
+
+        meta = PolicyServer(*load_for_eval(path)).metadata
+        window = _window(meta, n_points)
+        rows = [_local(path, window, seconds)]
+        with _server(path, threads, in_process) as url:
+            rows.append(_remote(url, window, 1, seconds))
+            if clients > 1:
+                rows.append(_remote(url, window, clients, seconds))
+    return {
+        "policy": meta["policy"] + ("" if run is not None else f" ({preset}, untrained)"),
+        "n_points": n_points if _has_points(meta) else None,
+        "torch_threads": threads,
+        "server": "thread" if in_process else "subprocess",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average "
+        + "/".join(f"{x:.1f}" for x in os.getloadavg()),
+        "seconds_per_row": seconds,
+        "rows": rows,
+    }
+
+
+def markdown(res: dict[str, Any]) -> str:
+    lines = [
+        f"{res['policy']}, {res['n_points']} points, torch threads {res['torch_threads']}, "
+        f"server in a {res['server']}; {res['machine']}; {res['seconds_per_row']:g} s per row",
+        "",
+        "| mode | clients | requests | p50 ms | p99 ms | requests/s |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in res["rows"]:
+        lines.append(
+            f"| {r['mode']} | {r['clients']} | {r['requests']} | {r['p50_ms']:.1f} | "
+            f"{r['p99_ms']:.1f} | {r['throughput_per_s']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(args: Args) -> int:
+    res = bench(
+        args.run,
+        policy=args.policy,
+        preset=args.preset,
+        clients=args.clients,
+        seconds=args.seconds,
+        threads=args.threads,
+        n_points=args.n_points,
+        in_process=args.in_process,
+    )
+    print(json.dumps(res, indent=1) if args.json else markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    import tyro
+
+    raise SystemExit(main(tyro.cli(Args, prog="python -m equimanip.serve.bench")))

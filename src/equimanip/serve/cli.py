@@ -1,0 +1,125 @@
+"""``equimanip serve``: a trained run behind a websocket, for a robot (or ``eval --remote``).
+
+    equimanip serve --run runs/dp3                       # ws://127.0.0.1:8765, this machine only
+    EQUIMANIP_SERVE_TOKEN=s3cret equimanip serve --run runs/dp3 --host 0.0.0.0 --port 9000
+
+Loads the run as the evaluator does (its EMA ``policy/``, its ``data.json``), prints the URL
+once listening, and serves until Ctrl-C or SIGTERM (exit 0). Each connection gets its own
+controller and observation history; see ``equimanip.serve.protocol`` for the messages and
+``equimanip.serve.PolicyClient`` for a client. Binds to 127.0.0.1 unless ``--host`` says
+otherwise; listening on another interface without a token prints a warning.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["Args", "main"]
+
+_LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+@dataclass(kw_only=True)
+class Args:
+    """Serve a trained policy over websockets (msgpack + numpy arrays).
+
+    Example: equimanip serve --run runs/dp3 --port 8765  (then: equimanip eval --remote
+    ws://127.0.0.1:8765 --out runs/dp3/eval_remote, or equimanip.serve.PolicyClient)
+
+    run: a training run directory (its EMA policy/) or a saved policy directory; host: the
+    interface to listen on (127.0.0.1: this machine only; 0.0.0.0: every interface); port:
+    0 picks a free one; token: a shared secret every client must send (default
+    $EQUIMANIP_SERVE_TOKEN; prefer the variable: arguments are visible to other users);
+    device: cpu or cuda[:i]; threads: torch threads for inference (default: half the cores,
+    at most 4: threads that compete with other work for the cores slow every call);
+    max_message_mb: larger requests are answered with an error; verbose: log every
+    connection and refused request.
+    """
+
+    run: Path
+    host: str = "127.0.0.1"
+    port: int = 8765
+    token: str | None = None
+    device: str = "cpu"
+    threads: int | None = None
+    max_message_mb: float = 16.0
+    verbose: bool = False
+
+    def __post_init__(self) -> None:
+        self.run = Path(self.run)
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port={self.port} must be in [0, 65535] (0: a free port)")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads={self.threads} must be >= 1 (or unset: the cores)")
+        if not self.max_message_mb * 2**20 >= 1024:
+            raise ValueError(f"max_message_mb={self.max_message_mb} must be >= 0.001")
+        if self.token == "":
+            raise ValueError("token='' is empty: give a secret or leave it unset")
+
+
+def main(args: Args) -> int:
+    """Load the run, serve until interrupted; returns 0."""
+    import torch
+
+    from .client import TOKEN_ENV
+    from .server import PolicyServer, default_threads
+
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
+    threads = args.threads or default_threads()
+    torch.set_num_threads(threads)
+    server = PolicyServer.from_run(
+        args.run,
+        device=args.device,
+        token=token,
+        threads=threads,
+        max_message_bytes=int(args.max_message_mb * 2**20),
+    )
+    if args.host not in _LOCAL_HOSTS and token is None:
+        print(
+            f"equimanip serve: warning: listening on {args.host} without a token: anyone who "
+            f"can reach this port can run the policy (set ${TOKEN_ENV})",
+            file=sys.stderr,
+        )
+
+    def ready(url: str) -> None:
+        m = server.metadata
+        print(
+            f"equimanip serve: {m['policy']} from {str(args.run)!r} on {url} "
+            f"(obs {', '.join(m['obs'])}; {m['n_action_steps']} of {m['horizon']} actions "
+            f"per chunk; token {'required' if token else 'off'}; Ctrl-C stops)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    async def run() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):  # not on Windows
+                loop.add_signal_handler(sig, stop.set)
+        await server.serve(args.host, args.port, stop=stop, ready=ready)
+
+    try:
+        asyncio.run(run())
+    except KeyboardInterrupt:
+        pass
+    print("equimanip serve: stopped", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    import tyro
+
+    raise SystemExit(main(tyro.cli(Args, prog="equimanip serve")))

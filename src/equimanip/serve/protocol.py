@@ -1,0 +1,189 @@
+"""The wire protocol of ``equimanip serve``: msgpack messages over one websocket, numpy arrays.
+
+Every message is one binary websocket frame holding a msgpack map with a ``"type"`` key.
+An optional ``"id"`` (any msgpack value) in a request is echoed in its reply.
+
+Arrays. A numpy array travels as a msgpack map with exactly these keys::
+
+    {"__ndarray__": 1, "dtype": "<f4", "shape": [1024, 3], "data": <bin: the C-order bytes>}
+
+``dtype`` is numpy's ``dtype.str`` (byte order + kind + item size): booleans ``|b1``, integers
+``|u1 |i1 <u2 <i2 <u4 <i4 <u8 <i8``, floats ``<f2 <f4 <f8`` (big-endian ``>`` accepted too);
+nothing else (no objects, strings or complex numbers: decoding never runs code).
+``len(data)`` must equal ``prod(shape) * itemsize``. Numpy scalars travel as plain numbers.
+
+Messages (server -> client first, on connect):
+
+=================  =====================================================================
+``metadata``       sent once on connect: ``protocol`` (PROTOCOL_VERSION), ``policy`` (name),
+                   ``obs`` ``{key: {"shape": [...], "dtype": "float32"}}`` for ONE frame
+                   (a string dimension such as ``"n"`` is any size, the same for every key
+                   that names it), ``text_keys`` (optional string observations, e.g.
+                   ``instruction``), ``n_obs_steps``, ``horizon``, ``n_action_steps``,
+                   ``action_start``, ``action_dim``, ``control_hz`` (``None`` if unknown),
+                   ``controller``, ``equivariance_group``, ``run`` (the run's data settings:
+                   ``task``, ``n_points``, ...), ``max_message_bytes``
+``error``          ``error`` (a code: ``bad_request``, ``too_large``, ``unauthorized``,
+                   ``internal``), ``message`` (says what was wrong), ``request`` (the type)
+=================  =====================================================================
+
+Requests (client -> server) and their replies:
+
+=============================================  ==============================================
+``{"type": "reset", "seed": int | None}``      new episode on this connection: a fresh
+                                               controller, its sampling noise seeded by
+                                               ``seed`` (random when None) -> ``{"type":
+                                               "reset", "seed": the seed, "episode": int}``
+``{"type": "act", "obs": {key: frame}}``       one control step: obs holds one frame per key
+                                               (shapes of ``metadata["obs"]``); the
+                                               connection's controller keeps the history and
+                                               the action queue -> ``{"type": "action",
+                                               "action": (action_dim,) float32, world frame,
+                                               "step": int, "new_chunk": bool}``
+``{"type": "infer", "obs": {key: window}}``    stateless: each key holds a window
+                                               ``(n_obs_steps, *frame shape)`` -> ``{"type":
+                                               "chunk", "actions": (horizon, action_dim)
+                                               float32}``; execute ``actions[action_start:
+                                               action_start + n_action_steps]``
+``{"type": "metadata"}``                       the metadata message again
+=============================================  ==============================================
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import msgpack
+import numpy as np
+
+__all__ = [
+    "ARRAY_KEY",
+    "PROTOCOL_VERSION",
+    "ProtocolError",
+    "RemoteError",
+    "Unauthorized",
+    "decode_array",
+    "encode_array",
+    "pack",
+    "unpack",
+]
+
+PROTOCOL_VERSION = 1
+ARRAY_KEY = "__ndarray__"
+_ARRAY_FIELDS = frozenset((ARRAY_KEY, "dtype", "shape", "data"))
+_MAX_NDIM = 32
+# kind + item size; either byte order (a 1-byte type has none: "|")
+_DTYPES = frozenset(
+    ["b1", "u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f2", "f4", "f8"],
+)
+
+
+class ProtocolError(ValueError):
+    """A message that does not follow the protocol (not msgpack, not a map, a bad array)."""
+
+
+class RemoteError(RuntimeError):
+    """The server answered a request with an error message; ``code`` is its error code."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"policy server: {code}: {message}")
+        self.code, self.message = code, message
+
+
+class Unauthorized(RemoteError):
+    """The server refused the connection's token (and closed the connection)."""
+
+
+def encode_array(a: np.ndarray) -> dict[str, Any]:
+    """A numpy array -> its msgpack map (module docstring). Raises ProtocolError for a dtype
+    outside the protocol's (objects, strings, complex)."""
+    a = np.asarray(a)
+    code = a.dtype.str[1:]
+    if code not in _DTYPES:
+        raise ProtocolError(
+            f"arrays of dtype {a.dtype} cannot be sent (bool, int, uint and float only)"
+        )
+    if not a.flags.c_contiguous:
+        a = a.copy(order="C")  # (np.ascontiguousarray would turn a 0-d array into 1-d)
+    return {ARRAY_KEY: 1, "dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def decode_array(d: Mapping[str, Any]) -> np.ndarray:
+    """The msgpack map of an array -> a writable numpy array in native byte order.
+    Raises ProtocolError naming what is wrong (dtype, shape, byte count)."""
+    if set(d) != _ARRAY_FIELDS:
+        raise ProtocolError(
+            f"an array map must have exactly the keys {sorted(_ARRAY_FIELDS)}; got {sorted(d)}"
+        )
+    dtype, shape, data = d["dtype"], d["shape"], d["data"]
+    if not (isinstance(dtype, str) and len(dtype) == 3 and dtype[0] in "<>|=" and dtype[1:]
+            in _DTYPES):  # fmt: skip
+        raise ProtocolError(
+            f"array dtype {dtype!r} is not one of the protocol's (e.g. '<f4', '|u1', '<i8')"
+        )
+    if not (
+        isinstance(shape, list)
+        and len(shape) <= _MAX_NDIM
+        and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
+    ):
+        raise ProtocolError(
+            f"array shape {shape!r} must be a list of at most {_MAX_NDIM} integers >= 0"
+        )
+    if not isinstance(data, bytes):
+        raise ProtocolError(f"array data must be msgpack bin, got {type(data).__name__}")
+    dt = np.dtype(dtype)
+    expected = math.prod(shape) * dt.itemsize
+    if len(data) != expected:
+        raise ProtocolError(
+            f"array of dtype {dtype} and shape {shape} needs {expected} bytes; got {len(data)}"
+        )
+    a = np.frombuffer(data, dtype=dt).reshape(shape)
+    return a.astype(dt.newbyteorder("="), copy=True)  # owns its memory, native byte order
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return encode_array(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if hasattr(obj, "__array__"):  # e.g. a CPU torch tensor
+        return encode_array(np.asarray(obj))
+    raise ProtocolError(f"cannot send a {type(obj).__name__} (numbers, str, lists, maps, arrays)")
+
+
+def _object_hook(d: dict) -> Any:
+    return decode_array(d) if ARRAY_KEY in d else d
+
+
+def _no_ext(code: int, data: bytes) -> Any:
+    raise ProtocolError(f"msgpack extension type {code} is not part of the protocol")
+
+
+def pack(msg: Mapping[str, Any]) -> bytes:
+    """A message (a map with ``"type"``; numpy arrays anywhere in it) -> msgpack bytes."""
+    return msgpack.packb(msg, default=_default, use_bin_type=True)
+
+
+def unpack(data: bytes | bytearray | memoryview | str) -> dict[str, Any]:
+    """msgpack bytes -> a message (arrays decoded). Raises ProtocolError for a text frame,
+    bytes that are not one msgpack value, a value that is not a map with a string ``type``,
+    or a malformed array."""
+    if isinstance(data, str):
+        raise ProtocolError("expected a binary websocket message holding msgpack, got text")
+    try:
+        msg = msgpack.unpackb(
+            data, object_hook=_object_hook, ext_hook=_no_ext, raw=False, strict_map_key=True
+        )
+    except ProtocolError:
+        raise
+    except (ValueError, TypeError, msgpack.exceptions.ExtraData) as err:
+        # msgpack raises ValueError subclasses (FormatError, StackError, ExtraData) and
+        # TypeError for a non-string map key
+        raise ProtocolError(f"message is not valid msgpack: {type(err).__name__}: {err}") from None
+    if not isinstance(msg, dict):
+        raise ProtocolError(f"a message must be a msgpack map, got {type(msg).__name__}")
+    if not isinstance(msg.get("type"), str):
+        raise ProtocolError(f"a message needs a string 'type'; got keys {sorted(msg)}")
+    return msg

@@ -1,0 +1,426 @@
+"""PolicyServer: one loaded policy answering observation -> action over websockets.
+
+Each connection has its own session: a controller (observation history, action queue) and
+the seed of its sampling noise, so clients never see each other's state; a ``reset`` starts a
+new episode for that connection only. The policy's weights are shared, so a policy's
+``reset()`` must hold no per-episode state of its own (no built-in family has any).
+
+Threads: the asyncio event loop reads, checks and answers messages; every call into the
+policy runs on ONE inference thread (requests of all clients queue there, in arrival order),
+so the loop keeps serving pings, errors and other clients while a chunk is sampled, and the
+policy is never entered by two threads at once. torch's intra-op threads parallelise each call.
+
+Bad input never ends the server nor another client's session: a message that is not msgpack,
+over ``max_message_bytes``, of an unknown type, or with observations of the wrong keys, shapes
+or dtypes is answered with an ``error`` message naming the problem, and the connection goes
+on. Only a frame over the transport limit (4 x max_message_bytes: it cannot be skipped
+unread) closes its connection, with websocket close code 1009.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import logging
+import os
+import secrets
+import threading
+import time
+import weakref
+from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+
+from equimanip.eval import controller_for, load_for_eval
+
+from ._spec import TEXT_KEYS, check_observation, obs_spec
+from .protocol import PROTOCOL_VERSION, ProtocolError, pack, unpack
+
+__all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "PolicyServer", "default_threads", "serve_in_thread"]
+
+log = logging.getLogger("equimanip.serve")
+
+DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
+TRANSPORT_FACTOR = 4  # frames up to this many times max_message_bytes get an error reply
+RUN_KEYS = ("task", "setting", "n_points", "table_points", "gripper_points", "point_rgb")
+_MAX_SEED = 2**63 - 1
+
+
+def default_threads() -> int:
+    """torch intra-op threads for the inference thread: half the cores, at most 4.
+
+    The other half is left to the event loop, the clients and the robot's own processes.
+    Every intra-op parallel region waits for its slowest thread, so threads that compete
+    with other work for the cores are slower than fewer threads: measured 2026-12 on a
+    2-core machine under other load, a tiny dp3 chunk took 13-39 ms with 1 thread and
+    100-3,856 ms with 2. Small policies gain little past 4 threads."""
+    return max(1, min(4, (os.cpu_count() or 2) // 2))
+
+
+class _Session:
+    """One connection's episode: controller, generator for ``infer``, counters, and the frame
+    shapes of the episode's first step (its history is stacked, so they may not change)."""
+
+    __slots__ = ("__weakref__", "controller", "generator", "seed", "episode", "steps", "peer",
+                 "shapes")  # fmt: skip
+
+    def __init__(self, peer: str) -> None:
+        self.controller: Any = None
+        self.generator: torch.Generator | None = None
+        self.seed: int | None = None
+        self.episode, self.steps, self.peer = 0, 0, peer
+        self.shapes: dict[str, tuple[int, ...]] = {}
+
+    def check_same_shapes(self, obs: Mapping[str, Any]) -> None:
+        """ValueError if a frame's shape differs from the episode's first frame's."""
+        for k, x in obs.items():
+            shape = getattr(x, "shape", None)
+            if shape is None:
+                continue
+            first = self.shapes.setdefault(k, tuple(shape))
+            if first != tuple(shape):
+                raise ValueError(
+                    f"observation {k!r} has shape {tuple(shape)}, but this episode's first "
+                    f"frame had {first}: keep the shapes within an episode (or reset)"
+                )
+
+    def close(self) -> None:
+        self.controller = self.generator = None
+
+
+def _error(code: str, message: str, request: str | None = None, rid: Any = None) -> dict:
+    out = {"type": "error", "error": code, "message": message, "request": request}
+    if rid is not None:
+        out["id"] = rid
+    return out
+
+
+def _control_hz(info: Mapping[str, Any]) -> float | None:
+    """The run's control rate: data.json's ``control_hz``, else the benchmark's for its tasks."""
+    if info.get("control_hz"):
+        return float(info["control_hz"])
+    task = info.get("task")
+    if not task:
+        return None
+    from equimanip.envs import TASKS, EquiManipEnv
+
+    if task in TASKS or task == "multi":  # one control step per rendered frame
+        return float(EquiManipEnv.metadata["render_fps"])
+    return None
+
+
+class PolicyServer:
+    """Serve ``policy`` (eval mode; on the device it is on) to websocket clients.
+
+    Args:
+        policy: a Policy (``config.obs_keys``, ``n_obs_steps``, ``horizon``,
+            ``n_action_steps``; ``predict_action``) or any object the evaluator can step.
+        info: the run's ``data.json`` (task, n_points, ...), sent in the metadata.
+        token: if set, a connection must send ``Authorization: Bearer <token>``; any other
+            is answered with an ``unauthorized`` error and closed (close code 1008).
+        max_message_bytes: larger requests are answered with a ``too_large`` error.
+        threads: torch intra-op threads of the inference thread (None: torch's setting).
+
+    Use :meth:`from_run`, then ``await server.serve(host, port)`` (blocks) or
+    :func:`serve_in_thread` (a background thread, for notebooks and tests).
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        info: Mapping[str, Any] | None = None,
+        *,
+        token: str | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        threads: int | None = None,
+    ) -> None:
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads={threads} must be >= 1 (or None: torch's setting)")
+        if max_message_bytes < 1024:
+            raise ValueError(f"max_message_bytes={max_message_bytes} must be >= 1024")
+        if token is not None and not token:
+            raise ValueError("token='' is empty: give a secret, or None for no token")
+        self.policy = policy.eval() if hasattr(policy, "eval") else policy
+        self.info = dict(info or {})
+        self.token = token
+        self.max_message_bytes = int(max_message_bytes)
+        cfg = policy.config
+        self.spec = obs_spec(policy)
+        self.n_obs_steps = int(cfg.n_obs_steps)
+        probe = controller_for(self.policy, 0)  # fails here, not on a client's first step
+        self.metadata: dict[str, Any] = {
+            "type": "metadata",
+            "protocol": PROTOCOL_VERSION,
+            "policy": getattr(cfg, "name", type(policy).__name__),
+            "obs": self.spec,
+            "text_keys": list(TEXT_KEYS),
+            "obs_keys": list(cfg.obs_keys),
+            "n_obs_steps": self.n_obs_steps,
+            "horizon": int(cfg.horizon),
+            "n_action_steps": int(cfg.n_action_steps),
+            "action_start": int(getattr(cfg, "action_start", cfg.n_obs_steps - 1)),
+            "action_dim": int(getattr(cfg, "action_dim", 10)),
+            "control_hz": _control_hz(self.info),
+            "controller": type(probe).__name__,
+            "equivariance_group": getattr(type(policy), "equivariance_group", None),
+            "run": {k: self.info.get(k) for k in RUN_KEYS},
+            "max_message_bytes": self.max_message_bytes,
+        }
+        self._metadata_bytes = pack(self.metadata)
+        self.threads = threads
+        self._executor: ThreadPoolExecutor | None = None  # the inference thread, while serving
+        self._active: set[_Session] = set()
+        self._alive: weakref.WeakSet[_Session] = weakref.WeakSet()
+        self.requests = self.errors = self.connections_total = 0
+        self._server: Server | None = None
+
+    @classmethod
+    def from_run(cls, run: str | Path, *, device: str = "cpu", **kwargs: Any) -> PolicyServer:
+        """Load a training run directory (its EMA ``policy/`` and ``data.json``) or a saved
+        policy directory, as the evaluator does, onto ``device``."""
+        policy, info = load_for_eval(run)
+        return cls(policy.to(device), info, **kwargs)
+
+    # ---------------------------------------------------------------- state, for tests
+    @property
+    def n_connections(self) -> int:
+        """Connections open now."""
+        return len(self._active)
+
+    @property
+    def n_sessions_alive(self) -> int:
+        """Session objects not yet freed (equals n_connections once garbage is collected)."""
+        return len(self._alive)
+
+    @property
+    def port(self) -> int:
+        if self._server is None:
+            raise RuntimeError("the server is not listening")
+        return int(self._server.sockets[0].getsockname()[1])
+
+    # ---------------------------------------------------------------- policy calls
+    def _new_episode(self, session: _Session, seed: int) -> None:
+        """(inference thread) A fresh controller, seeded as the evaluator seeds one."""
+        session.controller = controller_for(self.policy, seed)
+        session.controller.reset()
+        device = next(iter(self.policy.buffers()), torch.empty(0)).device
+        session.generator = torch.Generator(device).manual_seed(seed)
+        session.seed, session.steps, session.shapes = seed, 0, {}
+        session.episode += 1
+
+    def _act(self, session: _Session, obs: dict) -> dict:
+        if session.controller is None:  # a client that steps without a reset
+            self._new_episode(session, secrets.randbelow(_MAX_SEED))
+            session.check_same_shapes(obs)
+        ctrl = session.controller
+        before = getattr(ctrl, "n_predictions", None)
+        action = np.asarray(ctrl.act(obs), dtype=np.float32)
+        session.steps += 1
+        new = before is not None and getattr(ctrl, "n_predictions", None) != before
+        return {"type": "action", "action": action, "step": session.steps, "new_chunk": new}
+
+    def _infer(self, session: _Session, obs: dict) -> dict:
+        if session.generator is None:
+            self._new_episode(session, secrets.randbelow(_MAX_SEED))
+        device = session.generator.device
+        batch: dict[str, Any] = {}
+        for k, v in obs.items():
+            if isinstance(v, str):
+                batch[k] = [v]
+                continue
+            t = torch.from_numpy(v)
+            batch[k] = (t.float() if t.is_floating_point() else t)[None].to(device)
+        with torch.no_grad():
+            chunk = self.policy.predict_action(batch, generator=session.generator)
+        return {"type": "chunk", "actions": chunk[0].detach().to("cpu", torch.float32).numpy()}
+
+    # ---------------------------------------------------------------- messages
+    async def _call(self, fn: Callable, *args: Any) -> Any:
+        return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+
+    async def _answer(self, session: _Session, raw: bytes | str) -> dict | bytes:
+        self.requests += 1
+        if len(raw) > self.max_message_bytes:
+            return _error(
+                "too_large",
+                f"message of {len(raw)} bytes is over max_message_bytes={self.max_message_bytes}",
+            )
+        try:
+            msg = unpack(raw)
+        except ProtocolError as err:
+            return _error("bad_request", str(err))
+        kind, rid = msg["type"], msg.get("id")
+        try:
+            if kind == "metadata":
+                return self._metadata_bytes if rid is None else {**self.metadata, "id": rid}
+            if kind == "reset":
+                seed = msg.get("seed")
+                if seed is None:
+                    seed = secrets.randbelow(_MAX_SEED)
+                elif (
+                    isinstance(seed, bool)
+                    or not isinstance(seed, int)
+                    or not (0 <= seed <= _MAX_SEED)
+                ):
+                    raise ValueError(f"seed={seed!r} must be an integer in [0, 2**63 - 1] or nil")
+                await self._call(self._new_episode, session, seed)
+                reply = {"type": "reset", "seed": seed, "episode": session.episode}
+            elif kind == "act":
+                obs = check_observation(msg.get("obs"), self.spec)
+                if session.controller is not None:  # (a first step starts a new episode)
+                    session.check_same_shapes(obs)
+                reply = await self._call(self._act, session, obs)
+            elif kind == "infer":
+                obs = check_observation(msg.get("obs"), self.spec, window=self.n_obs_steps)
+                reply = await self._call(self._infer, session, obs)
+            else:
+                raise ValueError(f"unknown message type {kind!r} (reset, act, infer or metadata)")
+        except ValueError as err:  # bad input, as the checks and the policy name it
+            return _error("bad_request", str(err), kind, rid)
+        except Exception as err:  # a bug or a failed device: this request fails, not the server
+            log.exception("request %r from %s failed", kind, session.peer)
+            return _error("internal", f"{type(err).__name__}: {err}", kind, rid)
+        if rid is not None:
+            reply["id"] = rid
+        return reply
+
+    def _authorized(self, ws: ServerConnection) -> bool:
+        if self.token is None:
+            return True
+        got = (ws.request.headers.get("Authorization") or "") if ws.request else ""
+        return hmac.compare_digest(got.encode(), f"Bearer {self.token}".encode())
+
+    async def handler(self, ws: ServerConnection) -> None:
+        """One connection: metadata, then one reply per request, until it closes."""
+        peer = ":".join(map(str, ws.remote_address[:2])) if ws.remote_address else "?"
+        self.connections_total += 1
+        if not self._authorized(ws):
+            log.warning("refused %s: wrong or missing token", peer)
+            with contextlib.suppress(ConnectionClosed):
+                await ws.send(pack(_error("unauthorized", "a valid token is required "
+                                          "(header 'Authorization: Bearer <token>')")))  # fmt: skip
+                await ws.close(1008, "unauthorized")
+            return
+        session = _Session(peer)
+        self._active.add(session)
+        self._alive.add(session)
+        log.info("connected %s (%d open)", peer, len(self._active))
+        try:
+            await ws.send(self._metadata_bytes)
+            async for raw in ws:
+                reply = await self._answer(session, raw)
+                if isinstance(reply, dict) and reply.get("type") == "error":
+                    self.errors += 1
+                    log.info("%s: %s: %s", peer, reply["error"], reply["message"])
+                await ws.send(reply if isinstance(reply, bytes) else pack(reply))
+        except ConnectionClosed:
+            pass  # the client went away, even mid-request: its session goes with it
+        finally:
+            self._active.discard(session)
+            session.close()
+            log.info("disconnected %s (%d open)", peer, len(self._active))
+
+    # ---------------------------------------------------------------- lifecycle
+    async def start(self, host: str = "127.0.0.1", port: int = 8765) -> Server:
+        """Listen on ``host:port`` (port 0: any free port, see :attr:`port`)."""
+        if self._server is not None:
+            raise RuntimeError("PolicyServer.start: already serving")
+        init = (torch.set_num_threads, (self.threads,)) if self.threads else (None, ())
+        self._executor = ThreadPoolExecutor(
+            1, thread_name_prefix="equimanip-infer", initializer=init[0], initargs=init[1]
+        )
+        try:
+            self._server = await serve(
+                self.handler,
+                host,
+                port,
+                compression=None,  # arrays hardly compress; deflate would cost more than it saves
+                max_size=TRANSPORT_FACTOR * self.max_message_bytes,
+                max_queue=4,
+                server_header=None,
+            )
+        except OSError as err:
+            self._executor.shutdown()
+            self._executor = None
+            raise OSError(
+                err.errno, f"cannot listen on {host}:{port}: {err.strerror or err}"
+            ) from err
+        return self._server
+
+    async def close(self) -> None:
+        """Stop listening, close every connection, and finish the inference thread."""
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+            self._server = None
+        if self._executor is not None:  # waits for a request in flight, off the event loop
+            ex, self._executor = self._executor, None
+            await asyncio.to_thread(ex.shutdown, True)
+
+    async def serve(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        *,
+        stop: asyncio.Event | None = None,
+        ready: Callable[[str], None] | None = None,
+    ) -> None:
+        """Serve until ``stop`` is set (forever if None); ``ready(url)`` once listening."""
+        await self.start(host, port)
+        try:
+            if ready is not None:
+                ready(f"ws://{_url_host(host)}:{self.port}")
+            await (stop.wait() if stop is not None else asyncio.get_running_loop().create_future())
+        finally:
+            await self.close()
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
+
+
+@contextlib.contextmanager
+def serve_in_thread(
+    server: PolicyServer, host: str = "127.0.0.1", port: int = 0, *, timeout: float = 30.0
+) -> Iterator[str]:
+    """Run ``server`` on an event loop in a background thread; yields its ``ws://`` URL and
+    stops it (closing every connection) on exit. Start-up errors (port in use) are raised."""
+    started = threading.Event()
+    box: dict[str, Any] = {}
+
+    def run() -> None:
+        async def main() -> None:
+            box["loop"], box["stop"] = asyncio.get_running_loop(), asyncio.Event()
+
+            def ready(url: str) -> None:
+                box["url"] = url
+                started.set()
+
+            await server.serve(host, port, stop=box["stop"], ready=ready)
+
+        try:
+            asyncio.run(main())
+        except BaseException as err:  # reported to the caller if start-up failed
+            box["error"] = err
+            started.set()
+
+    thread = threading.Thread(target=run, name="equimanip-serve", daemon=True)
+    thread.start()
+    t0 = time.monotonic()
+    while not started.wait(0.05):
+        if time.monotonic() - t0 > timeout:
+            raise TimeoutError(f"the policy server did not start within {timeout:g} s")
+    if "error" in box:
+        raise box["error"]
+    try:
+        yield box["url"]
+    finally:
+        box["loop"].call_soon_threadsafe(box["stop"].set)
+        thread.join(timeout)

@@ -1,0 +1,88 @@
+"""`equimanip serve` as a user runs it: a process that prints its URL, serves, refuses a wrong
+token, and stops cleanly on SIGTERM; bad arguments are refused before loading."""
+
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import tyro
+
+from equimanip.serve import TOKEN_ENV, PolicyClient, PolicyServer, Unauthorized, serve_in_thread
+from equimanip.serve import cli as serve_cli
+
+_GUARD_S = 120  # far above the ~10 s a start on 2 loaded cores takes
+
+
+def _lines(stream) -> queue.Queue:
+    q: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [q.put(x) for x in stream], daemon=True).start()
+    return q
+
+
+def test_serve_process_serves_checks_its_token_and_stops_cleanly(tiny_run):
+    """SIGTERM (a service manager's stop; Ctrl-C's SIGINT takes the same path) ends it with
+    exit 0 after closing its connections."""
+    env = {**os.environ, TOKEN_ENV: "s3cret", "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "equimanip.serve.cli", "--run", str(tiny_run), "--port", "0"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        lines = _lines(proc.stderr)
+        first = lines.get(timeout=_GUARD_S)
+        url = re.search(r"on (ws://127\.0\.0\.1:\d+)", first)
+        assert url and "dp from" in first and "token required" in first, first
+        with pytest.raises(Unauthorized):
+            PolicyClient(url.group(1), token="wrong")
+        with PolicyClient(url.group(1), token="s3cret") as client:
+            client.reset(seed=0)
+            assert client.act({"agent_pos": np.zeros(13, np.float32)}).shape == (10,)
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=_GUARD_S) == 0
+        rest = "".join(iter(lambda: lines.get(timeout=5), "equimanip serve: stopped\n"))
+        assert "Traceback" not in rest, rest
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (dict(port=70000), "port=70000 must be in"),
+        (dict(port=-1), "port=-1 must be in"),
+        (dict(threads=0), "threads=0 must be >= 1"),
+        (dict(token=""), "token='' is empty"),
+        (dict(max_message_mb=0.0), "max_message_mb=0.0 must be"),
+    ],
+)
+def test_serve_arguments_are_checked(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        serve_cli.Args(run="r", **kw)
+
+
+def test_serve_refuses_a_directory_that_is_no_run(tmp_path):
+    with pytest.raises(ValueError, match="neither a run directory"):
+        serve_cli.main(serve_cli.Args(run=tmp_path, port=0))
+
+
+def test_port_in_use_is_named(tiny_run):
+    server = PolicyServer.from_run(tiny_run)
+    with serve_in_thread(server) as url:
+        port = int(url.rsplit(":", 1)[1])
+        with pytest.raises(OSError, match=f"cannot listen on 127.0.0.1:{port}"):
+            with serve_in_thread(PolicyServer.from_run(tiny_run), port=port):
+                pass
+        with PolicyClient(url) as client:  # the first one is untouched
+            assert client.reset(seed=4) == 4
+
+
+def test_help_has_an_example(capsys):
+    with pytest.raises(SystemExit):
+        tyro.cli(serve_cli.Args, args=["--help"], prog="equimanip serve")
+    out = capsys.readouterr().out
+    assert "Example: equimanip serve --run runs/dp3" in out and "--token" in out
