@@ -9,6 +9,9 @@ from ._types import SH, Custom, Invariant, Point, Rotation, Vector, VectorFeatur
 from .check import layer_case
 
 f64 = torch.float64
+# far from the origin: float64 points, float32 features, 1e3 m (no float32 coordinate can hold
+# a cloud 1 km away better than ~6e-5 m)
+FAR = dict(translation_range=1e3, point_dtype=f64)
 
 
 @layer_case("geometry.rotation_6d_to_matrix", "so3")
@@ -143,37 +146,13 @@ def _register_sh_layers():
         )
         return layer, inputs, (Point(), SH(LMAX), Point(), SH(LMAX)), (SH(LMAX),)
 
-
-# ------------------------------------------------ far from the origin: float64 points, 1e3 m
-# (float32 features; no float32 coordinate can hold a cloud 1 km away better than ~6e-5 m)
-FAR = dict(translation_range=1e3, point_dtype=f64)
-
-
-def _register_far_cases():
-    from .. import nn as enn
-
-    @layer_case("nn.SHMaxPool @1e3 m", "se3", **FAR)
-    def _maxpool_far(gen):
-        layer = enn.SHMaxPool(LMAX, k=16)
-        inputs = (_randn(gen, 2, 512, 3), _randn(gen, 2, 512, M, C), _randn(gen, 2, 128, 3))
-        return layer, inputs, (Point(), SH(LMAX), Point()), (SH(LMAX),)
-
-    @layer_case("nn.SHUpsample @1e3 m", "se3", **FAR)
-    def _upsample_far(gen):
-        layer = enn.SHUpsample(LMAX, k=3)
-        inputs = (_randn(gen, 2, 128, 3), _randn(gen, 2, 128, M, C), _randn(gen, 2, 512, 3))
-        return layer, inputs, (Point(), SH(LMAX), Point()), (SH(LMAX),)
-
-    @layer_case("nn.GraphAttentionBlock @1e3 m", "se3", "grid", **FAR)
-    def _attention_far(gen):
-        layer = enn.GraphAttentionBlock(LMAX, 2, C, k=16, r_max=2.0).double()
-        inputs = (
-            _randn(gen, 1, 256, 3),
-            _randn(gen, 1, 256, M, C),
-            _randn(gen, 1, 64, 3),
-            _randn(gen, 1, 64, M, C),
-        )
-        return layer, inputs, (Point(), SH(LMAX), Point(), SH(LMAX)), (SH(LMAX),)
+    # the same builders with the scene 1e3 m away (float64 points, float32 features)
+    for name, tol, build in (
+        ("nn.SHMaxPool", "exact", _maxpool),
+        ("nn.SHUpsample", "exact", _upsample),
+        ("nn.GraphAttentionBlock", "grid", _attention),
+    ):
+        layer_case(f"{name} @1e3 m", "se3", tol, **FAR)(build)
 
 
 # ---------------------------------------------------------------- vector neurons (c, 3)
@@ -209,5 +188,4 @@ def _register_vn_layers():
 
 
 _register_sh_layers()
-_register_far_cases()
 _register_vn_layers()
