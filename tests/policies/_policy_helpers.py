@@ -9,7 +9,9 @@ from equimanip.policies import config_class, make_policy
 
 
 def tiny_store():
-    return make_synthetic_store(None, n_episodes=2, episode_len=20, n_points=32, seed=0)
+    return make_synthetic_store(
+        None, n_episodes=2, episode_len=20, n_points=32, wrist_rgb=(84, 84), seed=0
+    )
 
 
 def tiny_policy(name: str, store, seed: int = 0):

@@ -53,3 +53,26 @@ class FakeDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int):
         return {"obs": self.obs[i], "action": self.action[i]}
+
+
+def tiny_config(**overrides):
+    """The trainer tests' TrainConfig: 8 CPU steps of batch 8, checkpoints every 4, seeded."""
+    from equimanip.train import TrainConfig
+
+    base = dict(
+        steps=8,
+        batch_size=8,
+        lr=1e-2,
+        warmup=2,
+        ckpt_every=4,
+        log_every=1,
+        device="cpu",
+        progress=False,
+        seed=3,
+    )
+    return TrainConfig(**{**base, **overrides})
+
+
+def seeded_fake_policy() -> FakePolicy:
+    torch.manual_seed(0)
+    return FakePolicy(FakeConfig())

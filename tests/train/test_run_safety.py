@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 from _run_files import snapshot
-from _train_fakes import FakeConfig, FakeDataset, FakePolicy
+from _train_fakes import FakeDataset, seeded_fake_policy, tiny_config
 from torch.optim.optimizer import register_optimizer_step_pre_hook
 
 from equimanip.train import (
@@ -21,7 +21,6 @@ from equimanip.train import (
     CosineWithWarmup,
     RunLock,
     RunLockedError,
-    TrainConfig,
     list_checkpoints,
     load_checkpoint,
     read_log,
@@ -32,24 +31,10 @@ HERE = Path(__file__).parent
 
 
 def _cfg(**kw):
-    base = dict(
-        steps=4,
-        batch_size=8,
-        lr=1e-2,
-        warmup=2,
-        ckpt_every=2,
-        log_every=1,
-        device="cpu",
-        progress=False,
-        seed=3,
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    return tiny_config(**{"steps": 4, "ckpt_every": 2, **kw})
 
 
-def _policy():
-    torch.manual_seed(0)
-    return FakePolicy(FakeConfig())
+_policy = seeded_fake_policy
 
 
 def _steps(run):

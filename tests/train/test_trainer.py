@@ -2,11 +2,17 @@ import math
 
 import pytest
 import torch
-from _train_fakes import FakeConfig, FakeDataset, FakePolicy, OtherPolicy
+from _train_fakes import (
+    FakeConfig,
+    FakeDataset,
+    FakePolicy,
+    OtherPolicy,
+    seeded_fake_policy,
+    tiny_config,
+)
 
 from equimanip.train import (
     CosineWithWarmup,
-    TrainConfig,
     _checkpoint,
     ema_decay,
     find_latest_checkpoint,
@@ -16,26 +22,8 @@ from equimanip.train import (
     train,
 )
 
-
-def _cfg(**kw):
-    base = dict(
-        steps=8,
-        batch_size=8,
-        lr=1e-2,
-        warmup=2,
-        ckpt_every=4,
-        log_every=1,
-        device="cpu",
-        progress=False,
-        seed=3,
-    )
-    base.update(kw)
-    return TrainConfig(**base)
-
-
-def _policy():
-    torch.manual_seed(0)
-    return FakePolicy(FakeConfig())
+_cfg = tiny_config
+_policy = seeded_fake_policy
 
 
 def _losses(run):

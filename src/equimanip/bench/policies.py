@@ -28,6 +28,11 @@ ROWS: list[tuple[str, str, str, dict]] = [
     ("equibot cpu (DDPM 100)", "equibot", "cpu", {"kind": "ddpm", "num_inference_steps": 100}),
     ("equibot paper (DDIM 8)", "equibot", "paper", {"kind": "ddim", "num_inference_steps": 8}),
     ("equibot paper (DDPM 100)", "equibot", "paper", {"kind": "ddpm", "num_inference_steps": 100}),
+    ("e3flow cpu (Euler 10)", "e3flow", "cpu", {}),
+    ("sdp cpu (DDPM 100)", "sdp", "cpu", {}),
+    ("sdp cpu (DDIM 10)", "sdp", "cpu", {"kind": "ddim", "num_inference_steps": 10}),
+    ("e3flow paper (Euler 10)", "e3flow", "paper", {}),
+    ("sdp paper (DDPM 100)", "sdp", "paper", {}),
 ]
 
 
@@ -39,7 +44,7 @@ def build(name: str, preset: str, scheduler: dict):
         from ..policies.equibot import equibot_preset
 
         cfg = equibot_preset(preset)
-    else:  # dp3's defaults are the paper's sizes
+    else:  # dp3's, e3flow's and sdp's defaults are the paper's sizes
         cfg = cls()
     if scheduler:
         cfg = dataclasses.replace(cfg, scheduler=dataclasses.replace(cfg.scheduler, **scheduler))
@@ -65,7 +70,9 @@ class Args:
 
 def main(args: Args) -> int:
     torch.set_num_threads(args.threads)
-    store = make_synthetic_store(None, n_episodes=2, episode_len=24, n_points=args.n_points)
+    store = make_synthetic_store(
+        None, n_episodes=2, episode_len=24, n_points=args.n_points, wrist_rgb=(84, 84)
+    )
     rows = []
     for label, name, preset, sched in ROWS:
         if args.only and args.only not in label:

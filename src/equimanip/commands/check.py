@@ -32,7 +32,9 @@ def policy_rows(args: Args) -> list[dict]:
     from equimanip.policies import config_class, make_policy, policy_class, policy_names
     from equimanip.policies.equivariance import policy_equivariance_error
 
-    store = make_synthetic_store(None, n_episodes=2, episode_len=20, n_points=64, seed=args.seed)
+    store = make_synthetic_store(
+        None, n_episodes=2, episode_len=20, n_points=64, wrist_rgb=(84, 84), seed=args.seed
+    )
     rows = []
     for name in policy_names():
         group = getattr(policy_class(name), "equivariance_group", None)
