@@ -89,3 +89,58 @@ def test_backward_reaches_every_parameter():
     assert fs.grad is not None and torch.isfinite(fs.grad).all()
     missing = [n for n, p in blk.named_parameters() if p.grad is None]
     assert not missing, missing
+
+
+def _conditioned(seed=0):
+    torch.manual_seed(seed)
+    blk = GraphAttentionBlock(2, 1, 4, 4, 4, heads=2, k=4, ffn_activation="gate", cond_dim=5)
+    for p in blk.ffn_film.mlp[-1].parameters():  # off the identity init: the condition acts
+        torch.nn.init.normal_(p, std=0.5)
+    return blk
+
+
+def test_condition_through_ifilm_is_invariant_and_acts():
+    """cond (b, d) enters the feed-forward through an iFiLM: the block stays exactly equivariant
+    with an invariant condition, and another condition changes the output."""
+    from equimanip.testing import Invariant
+
+    blk = _conditioned()
+    xs, fs, xd, fd = _inputs(5, c_src=4, c_dst=4, lmax=2)
+    cond = torch.randn(2, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    types = (Point(), SH(2), Point(), SH(2), Invariant())
+    fn = _WithCond(blk)
+    assert_equivariant(fn, (xs, fs, xd, fd, cond), types, SH(2), group="se3", n_elements=6)
+    blk = blk.double()
+    a, b = blk(xs, fs, xd, fd, cond=cond), blk(xs, fs, xd, fd, cond=cond.flip(0))
+    assert not torch.allclose(a, b), "the condition does not reach the output"
+    # a per-batch condition: element 0 with cond[0] equals element 0 alone
+    one = blk(xs[:1], fs[:1], xd[:1], fd[:1], cond=cond[:1])
+    torch.testing.assert_close(one, a[:1])
+
+
+class _WithCond(torch.nn.Module):
+    def __init__(self, blk):
+        super().__init__()
+        self.blk = blk
+
+    def forward(self, xs, fs, xd, fd, cond):
+        return self.blk(xs, fs, xd, fd, cond=cond)
+
+
+def test_condition_bad_input():
+    blk = _conditioned()
+    xs, fs, xd, fd = (t.float() for t in _inputs(6, c_src=4, c_dst=4, lmax=2))
+    with pytest.raises(ValueError, match=r"cond must have shape \(b=2, 5\), got None"):
+        blk(xs, fs, xd, fd)
+    with pytest.raises(ValueError, match=r"cond must have shape \(b=2, 5\), got \(2, 4\)"):
+        blk(xs, fs, xd, fd, cond=torch.zeros(2, 4))
+    bad = torch.zeros(2, 5)
+    bad[1, 2] = float("nan")
+    with pytest.raises(ValueError, match="cond contains NaN"):
+        blk(xs, fs, xd, fd, cond=bad)
+    plain = GraphAttentionBlock(2, 1, 4, heads=2, k=4)
+    assert plain.ffn_film is None
+    with pytest.raises(ValueError, match="cond_dim=0"):
+        plain(xs, fs, xd, fd, cond=torch.zeros(2, 5))
+    with pytest.raises(ValueError, match="cond_dim must be an int >= 0"):
+        GraphAttentionBlock(2, 1, 4, heads=2, cond_dim=-1)

@@ -5,7 +5,9 @@ One block: destination point i attends to its k nearest source points j.
   value_ij   = SO2Conv(NormGate(message_ij)),   logits_ij = per-head dot of invariant (m = 0)
   outputs of the first convolution; softmax over the k neighbours, per head
   out_i      = dst_i + Linear(sum_j a_ij value_ij)
-  out_i      = out_i + Linear(SeparableS2Activation(Linear(norm(out_i))))
+  out_i      = out_i + Linear(SeparableS2Activation(iFiLM(Linear(norm(out_i)), cond)))
+(the iFiLM only when the block is built with cond_dim > 0: an invariant condition, e.g. EquAct's
+language embedding, scales each l > 0 block and shifts l = 0, so the block stays equivariant).
 Source and destination sets may differ (point -> point with the same set, or point -> query).
 Points (b, n, 3) share one frame; features (b, n, (lmax+1)**2, c) are in that frame's SH basis.
 Equivariant under SE(3): edges use only distances and edge vectors, all gates are invariant.
@@ -20,6 +22,7 @@ from torch import Tensor, nn
 
 from ..reps import SHLayout
 from ._activation import NormGate, SeparableS2Activation
+from ._film import iFiLM
 from ._linear import EquivariantLinear, _check_pos_int
 from ._norm import EquivariantRMSNorm
 from ._points import _check_xyz, gather_points, knn
@@ -62,9 +65,12 @@ class GraphAttentionBlock(nn.Module):
         c_ffn: feed-forward width (default 2 c_out).
         ffn_activation: "separable_s2" (EquiformerV2; equivariant up to its grid's aliasing,
             resolution `s2_resolution`, default chosen from lmax) or "gate" (NormGate; exact).
+        cond_dim: size of an invariant condition `cond (b, cond_dim)` applied by an `iFiLM` to
+            the feed-forward's hidden features (0: no condition, the block takes none).
 
     forward(xyz_src (b, n, 3), feat_src (b, n, M, c_src), xyz_dst (b, q, 3),
-            feat_dst (b, q, M, c_dst), idx (b, q, k) optional kNN of dst among src)
+            feat_dst (b, q, M, c_dst), idx (b, q, k) optional kNN of dst among src,
+            cond (b, cond_dim) when cond_dim > 0)
         -> (b, q, M, c_out).
     """
 
@@ -85,6 +91,7 @@ class GraphAttentionBlock(nn.Module):
         c_ffn: int | None = None,
         ffn_activation: str = "separable_s2",
         s2_resolution: tuple[int, int] | None = None,
+        cond_dim: int = 0,
     ) -> None:
         super().__init__()
         c_dst = c_src if c_dst is None else c_dst
@@ -104,6 +111,8 @@ class GraphAttentionBlock(nn.Module):
             _check_pos_int(name, v)
         if lmax < 1:
             raise ValueError(f"lmax must be >= 1, got lmax={lmax!r}")
+        if isinstance(cond_dim, bool) or not isinstance(cond_dim, int) or cond_dim < 0:
+            raise ValueError(f"cond_dim must be an int >= 0, got {cond_dim=!r}")
         if ffn_activation not in ("separable_s2", "gate"):
             raise ValueError(
                 f"ffn_activation must be 'separable_s2' or 'gate', got {ffn_activation=!r}"
@@ -112,7 +121,7 @@ class GraphAttentionBlock(nn.Module):
             raise ValueError(f"c_hidden must be divisible by heads, got {c_hidden=}, {heads=}")
         self.lmax, self.mmax, self.k, self.heads = lmax, mmax, k, heads
         self.c_src, self.c_dst, self.c_out, self.c_hidden = c_src, c_dst, c_out, c_hidden
-        self.alpha_channels = alpha_channels
+        self.alpha_channels, self.cond_dim = alpha_channels, cond_dim
         self.rep_in = (SHLayout(lmax, c_src), SHLayout(lmax, c_dst))
         self.rep_out = SHLayout(lmax, c_out)
 
@@ -134,6 +143,7 @@ class GraphAttentionBlock(nn.Module):
 
         self.norm_ffn = EquivariantRMSNorm(lmax, c_out)
         self.ffn_in = EquivariantLinear(lmax, c_out, c_ffn)
+        self.ffn_film = iFiLM(lmax, c_ffn, cond_dim) if cond_dim else None
         self.ffn_act = (
             SeparableS2Activation(lmax, c_ffn, resolution=s2_resolution)
             if ffn_activation == "separable_s2"
@@ -145,6 +155,7 @@ class GraphAttentionBlock(nn.Module):
         return (
             f"lmax={self.lmax}, mmax={self.mmax}, c_src={self.c_src}, c_dst={self.c_dst}, "
             f"c_out={self.c_out}, heads={self.heads}, k={self.k}"
+            + (f", cond_dim={self.cond_dim}" if self.cond_dim else "")
         )
 
     def forward(
@@ -154,6 +165,7 @@ class GraphAttentionBlock(nn.Module):
         xyz_dst: Tensor,
         feat_dst: Tensor,
         idx: Tensor | None = None,
+        cond: Tensor | None = None,
     ) -> Tensor:
         _check_xyz("xyz_src", xyz_src)
         _check_xyz("xyz_dst", xyz_dst)
@@ -163,6 +175,7 @@ class GraphAttentionBlock(nn.Module):
             if f.shape[-1] != c:
                 raise ValueError(f"{name} must have {c} channels, got shape {tuple(f.shape)}")
         b, q = xyz_dst.shape[:2]
+        self._check_cond(cond, b)
         if idx is None:
             idx, _ = knn(xyz_dst, xyz_src, self.k)  # (b, q, k)
         elif tuple(idx.shape) != (b, q, self.k):
@@ -188,4 +201,18 @@ class GraphAttentionBlock(nn.Module):
         agg = torch.einsum("bqkh,bqkmhc->bqmhc", attn, value).flatten(-2)  # (b, q, M, C)
 
         x = (feat_dst if self.skip is None else self.skip(feat_dst)) + self.proj(agg)
-        return x + self.ffn_out(self.ffn_act(self.ffn_in(self.norm_ffn(x))))
+        hidden = self.ffn_in(self.norm_ffn(x))  # (b, q, M, c_ffn)
+        if self.ffn_film is not None:  # one invariant modulation per batch element
+            hidden = self.ffn_film(hidden, cond[:, None, :])
+        return x + self.ffn_out(self.ffn_act(hidden))
+
+    def _check_cond(self, cond: Tensor | None, b: int) -> None:
+        if not self.cond_dim:
+            if cond is not None:
+                raise ValueError(
+                    "cond was given but the block has cond_dim=0 (build it with cond_dim > 0)"
+                )
+            return
+        if not isinstance(cond, Tensor) or tuple(cond.shape) != (b, self.cond_dim):
+            shape = tuple(cond.shape) if isinstance(cond, Tensor) else cond
+            raise ValueError(f"cond must have shape (b={b}, {self.cond_dim}), got {shape}")

@@ -1,0 +1,23 @@
+"""EquAct: multi-task, language-conditioned SE(3)/SIM(3)-equivariant keyframe policy (ICLR 2026).
+See docs/equact.md."""
+
+from .config import GRID_FRAMES, PRESETS, EquActConfig, equact_preset
+from .embed import Scene, SceneEmbedding, crop_and_sample
+from .eptu import EPTU
+from .fields import RotationField, TranslationField, lattice
+from .model import EquActPolicy
+
+__all__ = [
+    "EPTU",
+    "GRID_FRAMES",
+    "PRESETS",
+    "EquActConfig",
+    "EquActPolicy",
+    "RotationField",
+    "Scene",
+    "SceneEmbedding",
+    "TranslationField",
+    "crop_and_sample",
+    "equact_preset",
+    "lattice",
+]

@@ -1,0 +1,333 @@
+"""EquAct configuration and its presets ("tiny", "cpu", "paper"; the field defaults are "paper")."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from ...reps import healpix_so3_grid_size
+from ..base import PolicyConfig
+from ..components.language import LanguageConfig, resolve_language_encoder
+
+__all__ = ["EquActConfig", "GRID_FRAMES", "PRESETS", "equact_preset"]
+
+GRID_FRAMES = ("gripper", "world")
+_OBS_KEYS = ("point_cloud", "agent_pos", "gravity", "point_rgb")
+_FFN = ("gate", "separable_s2")
+
+
+def _pos_int(name: str, v: Any, lo: int = 1) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ValueError(f"EquActConfig.{name}={v!r} must be an int >= {lo}")
+
+
+def _pos_float(name: str, v: Any) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+        raise ValueError(f"EquActConfig.{name}={v!r} must be a finite number > 0")
+
+
+@dataclass(kw_only=True)
+class EquActConfig(PolicyConfig):
+    """EquAct (ICLR 2026): language-conditioned SE(3)/SIM(3)-equivariant keyframe policy.
+
+    Lengths are canonical metres: world metres divided by the scene's scale (the latest cloud's
+    spread over the training clouds' mean spread, ``ref_spread``), i.e. metres at the size of
+    the training scenes.
+
+    Attributes:
+        obs_keys: "point_cloud" and "agent_pos" (required); "gravity" (an l = 1 input on every
+            point); "point_rgb" (each point's colour, three l = 0 inputs: the tasks name their
+            targets by colour).
+        input_points: at most this many points of the observed cloud, at evenly spaced indices
+            (a choice independent of the coordinates: the symmetry stays exact; it bounds the
+            cost of the crop and farthest-point sampling); 0 = all.
+        n_points: cloud points kept, by farthest-point sampling of the cropped cloud: the
+            EPTU's first level (with the virtual gripper points in front).
+        crop_radius: the cloud is cropped to a ball around its centroid of this radius in units
+            of its spread (mean distance to the centroid); 0 keeps every point.
+        virtual_points: virtual gripper points (>= 1): the TCP, then points up the approach
+            axis every ``virtual_spacing``; l = 1 inputs are the gripper's three axes, l = 0 its
+            opening.
+        lmax, mmax: SH degree of the EPTU's features and the largest |m| of its convolutions.
+        samples: farthest-point samples of each EPTU level below the first (strictly fewer;
+            empty: the first level only, no pooling).
+        channels: SH channels of the first level and of each level below (len(samples) + 1).
+        knn_k: neighbours per point of every EPTU block and pool.
+        heads: attention heads of every graph-attention block.
+        n_rbf: Gaussian radial basis functions per edge length.
+        r_max: the first level's radial-basis range (canonical m); it doubles at each level.
+        ffn_activation: the blocks' feed-forward activation: "gate" (NormGate, exact) or
+            "separable_s2" (EquiformerV2's; equivariant up to its S2 grid's aliasing).
+        upsample_k: coarse neighbours of each fine point in the SH upsampling.
+        trans_candidates: translation candidates per level: level 1 = this many points of the
+            cloud (farthest-point samples of the first level, the TCP first); levels 2 and 3 =
+            a cubic lattice of n x n x n points (n odd) around the previous level's winner.
+        trans_half_widths: half-widths (canonical m) of the level 2 and level 3 lattices.
+        trans_offset: the last level's winner moves by an offset, the block's l = 1 output at
+            it (an equivariant vector; beyond the paper), trained with a smooth L1 loss in units
+            of the level 3 spacing, so positions are not limited to the lattice.
+        trans_channels, trans_k, trans_r_max: the translation field's block (lmax 1).
+        rot_lmax, rot_mmax, rot_channels, rot_k, rot_r_max: the rotation / opening block at
+            the chosen position and the S2 signal it gives the spherical convolution.
+        rot_grid_level: HEALPix SO(3) grid level: 72 * 8**level rotations (3: 36,864).
+        rot_label_deg: width (degrees) of the Gaussian soft label over geodesic distance.
+        rot_refine_steps: at prediction, rounds of local refinement of the grid's best cells
+            (each a 3 x 3 x 3 lattice of axis-angle offsets evaluated exactly through Wigner-D,
+            half the previous width, from half the grid spacing; beyond the paper; 0: none).
+        rot_refine_top: how many of the best grid cells are refined (the best refined one
+            wins: two nearly equal peaks are both followed).
+        grid_frame: the frame of the translation lattices and the rotation grid: "gripper"
+            (the latest gripper rotation: moves with the scene, exact argmax equivariance) or
+            "world" (the world axes: not equivariant; an ablation the tests show failing).
+        language: the instruction branch ("auto" is resolved when the config is built).
+        max_keyframes: keyframe budget per episode of the controller.
+    """
+
+    name: str = "equact"
+    n_obs_steps: int = 1
+    horizon: int = 1
+    n_action_steps: int = 1
+    obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity", "point_rgb")
+    input_points: int = 0
+    n_points: int = 2048
+    crop_radius: float = 3.0
+    virtual_points: int = 3
+    virtual_spacing: float = 0.04
+    lmax: int = 3
+    mmax: int = 2
+    samples: tuple[int, ...] = (512, 128, 32)
+    channels: tuple[int, ...] = (32, 64, 128, 256)
+    knn_k: int = 16
+    heads: int = 4
+    n_rbf: int = 16
+    r_max: float = 0.1
+    ffn_activation: str = "separable_s2"
+    upsample_k: int = 3
+    trans_candidates: tuple[int, int, int] = (512, 9, 9)
+    trans_half_widths: tuple[float, float] = (0.16, 0.03)
+    trans_offset: bool = True
+    trans_channels: int = 64
+    trans_k: int = 16
+    trans_r_max: float = 0.3
+    rot_lmax: int = 4
+    rot_mmax: int = 3
+    rot_channels: int = 64
+    rot_k: int = 16
+    rot_r_max: float = 0.3
+    rot_grid_level: int = 3
+    rot_label_deg: float = 5.0
+    rot_refine_steps: int = 3
+    rot_refine_top: int = 4
+    grid_frame: str = "gripper"
+    language: LanguageConfig = field(default_factory=LanguageConfig)
+    max_keyframes: int = 12
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.samples = tuple(self.samples)
+        self.channels = tuple(self.channels)
+        self.trans_candidates = tuple(self.trans_candidates)
+        self.trans_half_widths = tuple(float(h) for h in self.trans_half_widths)
+        if (self.n_obs_steps, self.horizon, self.n_action_steps) != (1, 1, 1):
+            raise ValueError(
+                f"EquActConfig: {self.n_obs_steps=}, {self.horizon=}, {self.n_action_steps=} "
+                "must all be 1 (one observation -> the next keyframe)"
+            )
+        if self.action_dim != 10:
+            raise ValueError(f"EquActConfig.{self.action_dim=} must be 10")
+        if self.point_dim != 3:
+            raise ValueError(
+                f"EquActConfig.{self.point_dim=} must be 3: colours enter through the "
+                "'point_rgb' observation key (equimanip collect --point-rgb)"
+            )
+        if "point_cloud" not in self.obs_keys or "agent_pos" not in self.obs_keys:
+            raise ValueError(f"EquActConfig.{self.obs_keys=} must contain point_cloud, agent_pos")
+        extra = sorted(set(self.obs_keys) - set(_OBS_KEYS))
+        if extra:
+            raise ValueError(f"EquActConfig.{self.obs_keys=}: equact observes only {_OBS_KEYS}")
+        for f in ("n_points", "virtual_points", "lmax", "knn_k", "heads", "n_rbf", "upsample_k",
+                  "trans_channels", "trans_k", "rot_lmax", "rot_channels", "rot_k",
+                  "rot_refine_top", "max_keyframes"):  # fmt: skip
+            _pos_int(f, getattr(self, f))
+        for f in ("mmax", "rot_mmax", "rot_refine_steps"):
+            _pos_int(f, getattr(self, f), 0)
+        for f in ("virtual_spacing", "r_max", "trans_r_max", "rot_r_max", "rot_label_deg"):
+            _pos_float(f, getattr(self, f))
+        _pos_int("input_points", self.input_points, 0)
+        if self.input_points and self.input_points < self.n_points:
+            raise ValueError(
+                f"EquActConfig: {self.input_points=} must be 0 (all) or >= {self.n_points=}"
+            )
+        if not isinstance(self.trans_offset, bool):
+            raise ValueError(f"EquActConfig.{self.trans_offset=} must be a bool")
+        if not (math.isfinite(self.crop_radius) and self.crop_radius >= 0):
+            raise ValueError(f"EquActConfig.{self.crop_radius=} must be >= 0 (0: no crop)")
+        if self.mmax > self.lmax or self.rot_mmax > self.rot_lmax:
+            raise ValueError(
+                f"EquActConfig: {self.mmax=} <= {self.lmax=} and {self.rot_mmax=} <= "
+                f"{self.rot_lmax=} are needed"
+            )
+        if len(self.channels) != len(self.samples) + 1:
+            raise ValueError(
+                f"EquActConfig: len({self.channels=}) must be len({self.samples=}) + 1"
+            )
+        for f in ("samples", "channels"):
+            for v in getattr(self, f):
+                _pos_int(f, v)
+        levels = (self.n_points + self.virtual_points, *self.samples)
+        if any(a <= b for a, b in zip(levels, levels[1:])):
+            raise ValueError(
+                f"EquActConfig: the levels {levels} (n_points + virtual_points, then samples) "
+                "must strictly decrease"
+            )
+        if self.knn_k > levels[-1]:
+            raise ValueError(
+                f"EquActConfig: {self.knn_k=} must be <= the smallest level's {levels[-1]} points"
+            )
+        for c in (*self.channels, self.trans_channels, self.rot_channels):
+            if c % self.heads:
+                raise ValueError(
+                    f"EquActConfig: every channel count ({self.channels}, {self.trans_channels=}"
+                    f", {self.rot_channels=}) must divide by {self.heads=}"
+                )
+        if self.ffn_activation not in _FFN:
+            raise ValueError(f"EquActConfig.{self.ffn_activation=} must be one of {_FFN}")
+        if len(self.trans_candidates) != 3 or len(self.trans_half_widths) != 2:
+            raise ValueError(
+                f"EquActConfig: {self.trans_candidates=} needs 3 entries (cloud points, lattice "
+                f"n, lattice n) and {self.trans_half_widths=} 2"
+            )
+        for v in self.trans_candidates:
+            _pos_int("trans_candidates", v)
+        for v in self.trans_half_widths:
+            _pos_float("trans_half_widths", v)
+        if self.trans_candidates[0] > levels[0]:
+            raise ValueError(
+                f"EquActConfig: {self.trans_candidates[0]=} cloud candidates must be <= the "
+                f"first level's {levels[0]} points"
+            )
+        if any(n % 2 == 0 for n in self.trans_candidates[1:]):
+            raise ValueError(
+                f"EquActConfig: the lattice sizes {self.trans_candidates[1:]} must be odd (the "
+                "previous level's winner is then a candidate)"
+            )
+        if max(self.trans_k, self.rot_k) > levels[0]:
+            raise ValueError(
+                f"EquActConfig: {self.trans_k=} and {self.rot_k=} must be <= {levels[0]} points"
+            )
+        if self.rot_refine_top > healpix_so3_grid_size(self.rot_grid_level):  # level 0..5
+            raise ValueError(
+                f"EquActConfig: {self.rot_refine_top=} exceeds the grid's {self.rot_grid_size}"
+            )
+        if self.grid_frame not in GRID_FRAMES:
+            raise ValueError(f"EquActConfig.{self.grid_frame=} must be one of {GRID_FRAMES}")
+        if isinstance(self.language, dict):
+            self.language = LanguageConfig(**self.language)
+        if not isinstance(self.language, LanguageConfig):
+            raise ValueError(f"EquActConfig.language must be a LanguageConfig: {self.language!r}")
+        # the saved config names the encoder the weights were trained with
+        self.language.encoder = resolve_language_encoder(self.language.encoder)
+
+    @property
+    def levels(self) -> tuple[int, ...]:
+        """Points of every EPTU level: (n_points + virtual_points, *samples)."""
+        return (self.n_points + self.virtual_points, *self.samples)
+
+    @property
+    def rot_grid_size(self) -> int:
+        return healpix_so3_grid_size(self.rot_grid_level)
+
+    @classmethod
+    def tiny(cls, **kwargs: Any) -> EquActConfig:
+        """Test sizes (see PRESETS)."""
+        return equact_preset("tiny", **kwargs)
+
+    @classmethod
+    def cpu(cls, **kwargs: Any) -> EquActConfig:
+        """The "cpu" preset (see PRESETS), with field overrides."""
+        return equact_preset("cpu", **kwargs)
+
+    @classmethod
+    def paper(cls, **kwargs: Any) -> EquActConfig:
+        """The "paper" preset (the field defaults), with field overrides."""
+        return equact_preset("paper", **kwargs)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # tests: 24 points, the EPTU's first level only (each block costs ~10 ms of overhead at
+    # any size on this machine; tests/policies/test_equact.py covers the levels), a learned
+    # language table, 576 rotations
+    "tiny": dict(
+        obs_keys=("point_cloud", "agent_pos", "gravity"),
+        n_points=24,
+        virtual_points=1,
+        lmax=2,
+        mmax=1,
+        samples=(),
+        channels=(8,),
+        knn_k=4,
+        heads=2,
+        n_rbf=8,
+        r_max=0.2,
+        ffn_activation="gate",
+        trans_candidates=(8, 3, 3),
+        trans_half_widths=(0.15, 0.05),
+        trans_channels=8,
+        trans_k=4,
+        rot_lmax=2,
+        rot_mmax=1,
+        rot_channels=8,
+        rot_k=4,
+        rot_grid_level=1,
+        rot_label_deg=20.0,
+        rot_refine_steps=1,
+        rot_refine_top=2,
+        language=dict(encoder="learned", learned_dim=16, dim=16, layers=1, heads=2, out_dim=16),
+    ),
+    # 2 CPU cores: 256 points, three levels of 16-32-64 channels at lmax 2, gate activations,
+    # 4,608 rotations at lmax 3, the best 4 refined 3 times
+    "cpu": dict(
+        input_points=512,
+        n_points=256,
+        virtual_points=3,
+        lmax=2,
+        mmax=1,
+        samples=(64, 16),
+        channels=(16, 32, 64),
+        knn_k=8,
+        heads=2,
+        n_rbf=8,
+        r_max=0.15,
+        ffn_activation="gate",
+        trans_candidates=(48, 5, 5),
+        trans_half_widths=(0.16, 0.04),
+        trans_channels=16,
+        trans_k=8,
+        rot_lmax=3,
+        rot_mmax=2,
+        rot_channels=16,
+        rot_k=8,
+        rot_grid_level=2,
+        rot_label_deg=10.0,
+        rot_refine_steps=3,
+        rot_refine_top=4,
+        language=dict(dim=64, layers=1, heads=4, out_dim=64),
+    ),
+    "paper": dict(),
+}
+
+
+def equact_preset(preset: str = "cpu", **overrides: Any) -> EquActConfig:
+    """``EquActConfig`` of a named preset ("tiny", "cpu" or "paper"), with field overrides."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown EquAct preset={preset!r}; presets: {sorted(PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(EquActConfig)}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise ValueError(f"EquActConfig has no field(s) {bad}")
+    kw = {**PRESETS[preset], **overrides}
+    if isinstance(kw.get("language"), dict):
+        kw["language"] = LanguageConfig(**kw["language"])
+    return EquActConfig(**kw)
