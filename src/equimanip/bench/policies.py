@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..data import make_synthetic_store
+from ..data import ReplayStore, make_synthetic_episodes
 from ..policies import config_class, make_policy
 
 # (label, policy name, preset, scheduler overrides); the label states the sampler, so set it.
@@ -33,6 +33,7 @@ ROWS: list[tuple[str, str, str, dict]] = [
     ("sdp cpu (DDIM 10)", "sdp", "cpu", {"kind": "ddim", "num_inference_steps": 10}),
     ("e3flow paper (Euler 10)", "e3flow", "paper", {}),
     ("sdp paper (DDPM 100)", "sdp", "paper", {}),
+    ("equact cpu (one keyframe)", "equact", "cpu", {}),
 ]
 
 
@@ -70,9 +71,12 @@ class Args:
 
 def main(args: Args) -> int:
     torch.set_num_threads(args.threads)
-    store = make_synthetic_store(
-        None, n_episodes=2, episode_len=24, n_points=args.n_points, wrist_rgb=(84, 84)
-    )
+    # every key a family may observe: the cloud's colours as `point_rgb`, the wrist camera
+    eps, meta = make_synthetic_episodes(2, 24, args.n_points, rgb=True, wrist_rgb=(84, 84), seed=0)
+    for ep in eps:
+        ep["point_rgb"] = ep["point_cloud"][..., 3:].copy()
+        ep["point_cloud"] = ep["point_cloud"][..., :3].copy()
+    store = ReplayStore.from_episodes(eps, meta=meta)
     rows = []
     for label, name, preset, sched in ROWS:
         if args.only and args.only not in label:
