@@ -22,7 +22,7 @@ RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
 DP3_FLAGS := --lr 3e-4
 EQUIBOT_FLAGS := --lr 1e-3 --compile
 
-.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot
+.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -50,7 +50,7 @@ bench: $(STAMP)
 	$(EQ) bench ops --threads 1
 	$(EQ) bench env
 
-repro: repro-envs repro-baselines repro-equibot
+repro: repro-envs repro-baselines repro-equibot repro-e3flow
 
 # symmetry of every task (10 random g per setting) and expert success over 100 seeds
 repro-envs: $(STAMP)
@@ -82,3 +82,24 @@ repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 	  --out $(RUNS)/dp3_$(HARD_TASK) --minutes $(MINUTES_EQUIBOT)
 	$(EQ) eval --run $(RUNS)/dp3_$(HARD_TASK) --settings canonical,se3,sim3 \
 	  --episodes $(EPISODES) --workers 2 --no-progress
+
+# E3Flow (wrist camera + points, rectified flow, Euler 10) and SDP (same network, no images;
+# trained as diffusion, sampled by DDIM 10) side by side, one core each, on stores with the wrist
+# camera; evaluated in canonical / se3 / sim3
+MINUTES_E3FLOW ?= 25
+E3FLOW_EPISODES ?= 50
+$(RUNS)/%_10_wrist.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.py src/equimanip/data/collect.py
+	rm -rf $@
+	$(EQ) collect --task $* --setting canonical --episodes 10 --no-table-points --n-points 256 \
+	  --wrist-rgb --out $@
+
+repro-e3flow: $(RUNS)/pick_place_10_wrist.zarr
+	OMP_NUM_THREADS=1 $(EQ) train --policy e3flow $(RECIPE) --lr 1e-3 --data $< \
+	  --out $(RUNS)/e3flow_pick_place --minutes $(MINUTES_E3FLOW) & \
+	OMP_NUM_THREADS=1 $(EQ) train --policy sdp $(RECIPE) --lr 1e-3 --data $< \
+	  --set scheduler.kind='"ddim"' --set scheduler.num_inference_steps=10 \
+	  --out $(RUNS)/sdp_pick_place --minutes $(MINUTES_E3FLOW) & wait
+	for p in e3flow sdp; do \
+	  $(EQ) eval --run $(RUNS)/$${p}_pick_place --settings canonical,se3,sim3 \
+	    --episodes $(E3FLOW_EPISODES) --workers 2 --no-progress || exit 1; \
+	done
