@@ -3,9 +3,9 @@ image branch, training, checkpoints, the normaliser's windows, and bad input."""
 
 import pytest
 import torch
+from _policy_helpers import random_world_batch
 
 from equimanip.data import make_synthetic_store
-from equimanip.geometry import random_rotation_matrix
 from equimanip.policies import load_policy, make_policy, save_policy
 from equimanip.policies.components import FlowConfig, SchedulerConfig
 from equimanip.policies.e3flow import (
@@ -41,36 +41,12 @@ FAMILIES = {"e3flow": E3FlowConfig, "sdp": SDPConfig}
 
 
 def _batch(b=B, seed=0, dtype=torch.float64):
-    gen = torch.Generator().manual_seed(seed)
-    pc = torch.randn(b, T, N, 3, generator=gen, dtype=dtype) * 0.2 + torch.tensor([0.5, 0, 0.1])
-    rot = random_rotation_matrix(b, T, generator=gen, dtype=dtype)
-    agent = torch.cat(
-        [
-            torch.randn(b, T, 3, generator=gen, dtype=dtype) * 0.1 + 0.4,
-            rot.reshape(b, T, 9),
-            torch.rand(b, T, 1, generator=gen, dtype=dtype),
-        ],
-        -1,
+    batch, gen = random_world_batch(b, T, N, H, seed, dtype)
+    batch["obs/point_rgb"] = torch.rand(b, T, N, 3, generator=gen, dtype=dtype)
+    batch["obs/wrist_rgb"] = torch.randint(0, 256, (b, T, IMG, IMG, 3), generator=gen).to(
+        torch.uint8
     )
-    ra = random_rotation_matrix(b, H, generator=gen, dtype=dtype)
-    act = torch.cat(
-        [
-            torch.randn(b, H, 3, generator=gen, dtype=dtype) * 0.1 + 0.4,
-            ra[..., :, 0],
-            ra[..., :, 1],
-            torch.randn(b, H, 1, generator=gen, dtype=dtype).sign(),
-        ],
-        -1,
-    )
-    down = torch.randn(b, 1, 3, generator=gen, dtype=dtype)  # any direction: rotated scenes
-    return {
-        "obs/point_cloud": pc,
-        "obs/agent_pos": agent,
-        "obs/gravity": (down / down.norm(dim=-1, keepdim=True)).expand(b, T, 3),
-        "obs/point_rgb": torch.rand(b, T, N, 3, generator=gen, dtype=dtype),
-        "obs/wrist_rgb": torch.randint(0, 256, (b, T, IMG, IMG, 3), generator=gen).to(torch.uint8),
-        "action": act,
-    }
+    return batch
 
 
 def _obs(policy, data, **over):
