@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["farthest_point_sampling", "gather_points", "knn"]
+__all__ = ["evenly_spaced", "farthest_point_sampling", "gather_points", "knn"]
 
 _KNN_CHUNK_ELEMENTS = 1 << 22  # bound on the (b, q_chunk, n) distance block held at once
 
@@ -124,6 +124,16 @@ def knn(query: Tensor, source: Tensor, k: int) -> tuple[Tensor, Tensor]:
     dist, order = dist.sort(dim=-1, stable=True)  # topk does not promise the order of ties
     idx = idx.gather(-1, order)
     return idx, dist
+
+
+def evenly_spaced(x: Tensor, m: int | None) -> Tensor:
+    """(..., n, d) -> (..., m, d): the points at m evenly spaced indices (rounded) when
+    n > m > 0, else ``x`` itself (a cheap, deterministic subsample that keeps point order)."""
+    n = x.shape[-2]
+    if not m or n <= m:
+        return x
+    idx = torch.linspace(0, n - 1, m, device=x.device).round().long()
+    return x.index_select(-2, idx)
 
 
 def gather_points(x: Tensor, idx: Tensor) -> Tensor:

@@ -292,6 +292,25 @@ class Policy(nn.Module):
             )
         return self.normalizer.normalize("action", a).to(self.param_dtype)
 
+    def raw_action(self, batch: Mapping[str, Tensor]) -> Tensor:
+        """Check ``batch["action"]`` (b, horizon, action_dim) world frame and return it as it is
+        (families that canonicalise in float64 cast later). ValueError naming the key on a
+        missing key, a wrong shape, a non-float dtype, NaN or inf (skipped while tracing)."""
+        if "action" not in batch:
+            raise ValueError(f"batch needs key 'action'; got {sorted(batch)}")
+        a, c = batch["action"], self.config
+        if a.ndim != 3 or a.shape[1:] != (c.horizon, c.action_dim):
+            raise ValueError(
+                f"batch['action'] must be (b, horizon={c.horizon}, {c.action_dim}); "
+                f"got {tuple(a.shape)}"
+            )
+        if not a.is_floating_point():
+            raise ValueError(f"batch['action'] must be float; got dtype {a.dtype}")
+        if not torch.compiler.is_compiling() and not bool(torch.isfinite(a).all()):
+            word = "NaN" if bool(torch.isnan(a).any()) else "inf"
+            raise ValueError(f"{word} in batch key 'action'")
+        return a
+
     @property
     def device(self) -> torch.device:
         return next(self.buffers()).device

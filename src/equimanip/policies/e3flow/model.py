@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ...geometry import rotation_6d_to_matrix
-from ...nn import EquivariantLinear, FeatureEnhancement
+from ...nn import EquivariantLinear, FeatureEnhancement, evenly_spaced
 from ..base import Policy, register_policy
 from ..components import (
     DiffusionSampler,
@@ -328,11 +328,7 @@ class SphericalPolicy(Policy):
 
     def _subsample(self, x: Tensor) -> Tensor:
         """(..., n, d) -> (..., m, d) at evenly spaced indices when n > encoder_points."""
-        m, n = self.config.encoder_points, x.shape[-2]
-        if not m or n <= m:
-            return x
-        idx = torch.linspace(0, n - 1, m, device=x.device).round().long()
-        return x.index_select(-2, idx)
+        return evenly_spaced(x, self.config.encoder_points)
 
     # ---------------------------------------------------------------- conditioning
     def condition(
@@ -386,20 +382,6 @@ class SphericalPolicy(Policy):
         return self.network(x, t, self.condition(obs)["cond_sh"])
 
     # ---------------------------------------------------------------- shared head plumbing
-    def _check_action(self, batch: Mapping[str, Tensor]) -> Tensor:
-        if "action" not in batch:
-            raise ValueError(f"batch needs key 'action'; got {sorted(batch)}")
-        a, c = batch["action"], self.config
-        if a.ndim != 3 or a.shape[1:] != (c.horizon, c.action_dim):
-            raise ValueError(
-                f"batch['action'] must be (b, horizon={c.horizon}, {c.action_dim}); got "
-                f"{tuple(a.shape)}"
-            )
-        if not a.is_floating_point():
-            raise ValueError(f"batch['action'] must be float; got dtype {a.dtype}")
-        check_finite(a, "action")
-        return a  # world positions: canonicalised in float64 before the network's dtype
-
     def _canonical_action(self, a: Tensor, cnd: Mapping[str, Tensor]) -> Tensor:
         """World action (b, h, 10) -> normalized canonical action (b, h, 10)."""
         vec, sca = canonicalize(a, ACTION_COMPONENTS, cnd["centre"], cnd["scale"])
@@ -454,7 +436,7 @@ class E3FlowPolicy(SphericalPolicy):
         self.flow = FlowSampler(config.flow)
 
     def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        a = self._check_action(batch)
+        a = self.raw_action(batch)
         cnd = self.condition(batch)
         x_tau, target, tau = self.flow.noise(self._canonical_action(a, cnd))
         loss = F.mse_loss(self.network(x_tau, tau, cnd["cond_sh"]), target)
@@ -477,7 +459,7 @@ class SDPPolicy(SphericalPolicy):
         self.sampler = DiffusionSampler(config.scheduler)
 
     def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        a = self._check_action(batch)
+        a = self.raw_action(batch)
         cnd = self.condition(batch)
         noisy, target, t = self.sampler.noise(self._canonical_action(a, cnd))
         loss = F.mse_loss(self.network(noisy, t, cnd["cond_sh"]), target)

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ...geometry import rotation_6d_to_matrix
-from ...nn import farthest_point_sampling, gather_points
+from ...nn import evenly_spaced, farthest_point_sampling, gather_points
 from ..base import Policy, register_policy
 from ..components.language import build_language
 from ..equibot.encoder import check_finite, check_point_cloud
@@ -257,11 +257,7 @@ class EquActPolicy(Policy):
 
     def _subsample(self, x: Tensor) -> Tensor:
         """(b, n, d) -> (b, m, d) at evenly spaced indices when n > input_points."""
-        m, n = self.config.input_points, x.shape[-2]
-        if not m or n <= m:
-            return x
-        idx = torch.linspace(0, n - 1, m, device=x.device).round().long()
-        return x.index_select(-2, idx)
+        return evenly_spaced(x, self.config.input_points)
 
     def _check_fitted(self) -> None:
         if torch.compiler.is_compiling():

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ...geometry import rotation_6d_to_matrix
-from ...nn import VNInvariant
+from ...nn import VNInvariant, evenly_spaced
 from ..base import Policy, register_policy
 from ..components import DiffusionSampler, SinusoidalEmbedding
 from .canon import (
@@ -291,13 +291,9 @@ class EquiBotPolicy(Policy):
             "cond_vec": cond_vec,
         }
 
-    def _subsample(self, pc: Tensor) -> Tensor:
+    def _subsample(self, x: Tensor) -> Tensor:
         """(..., n, 3) -> (..., m, 3) at evenly spaced indices when n > encoder_points."""
-        m, n = self.config.encoder_points, pc.shape[-2]
-        if not m or n <= m:
-            return pc
-        idx = torch.linspace(0, n - 1, m, device=pc.device).round().long()
-        return pc.index_select(-2, idx)
+        return evenly_spaced(x, self.config.encoder_points)
 
     def denoise(self, x: Tensor, timesteps: Tensor, cond: Tensor, cond_vec: Tensor) -> Tensor:
         """Noise prediction in the canonical frame: x (b, h, 10) normalized canonical action,
@@ -316,7 +312,7 @@ class EquiBotPolicy(Policy):
 
     # ---------------------------------------------------------------- policy API
     def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        a = self.prepare_action_raw(batch)
+        a = self.raw_action(batch)  # world: canonicalised in float64
         cnd = self.condition(batch)
         x0 = self._canonical_action(a, cnd)
         noisy, target, t = self.sampler.noise(x0)
@@ -353,20 +349,6 @@ class EquiBotPolicy(Policy):
         return world.to(torch.promote_types(cond.dtype, self._point_cloud(obs).dtype))
 
     # ---------------------------------------------------------------- helpers
-    def prepare_action_raw(self, batch: Mapping[str, Tensor]) -> Tensor:
-        if "action" not in batch:
-            raise ValueError(f"batch needs key 'action'; got {sorted(batch)}")
-        a, c = batch["action"], self.config
-        if a.ndim != 3 or a.shape[1:] != (c.horizon, c.action_dim):
-            raise ValueError(
-                f"batch['action'] must be (b, horizon={c.horizon}, "
-                f"{c.action_dim}); got {tuple(a.shape)}"
-            )
-        check_finite(a, "action")
-        if not a.is_floating_point():
-            raise ValueError(f"batch['action'] must be float; got dtype {a.dtype}")
-        return a  # world positions: canonicalised in float64 before the network's dtype
-
     def _canonical_action(self, a: Tensor, cnd: Mapping[str, Tensor]) -> Tensor:
         """World action (b, h, 10) -> normalized canonical action (b, h, 10)."""
         vec, sca = canonicalize(a, ACTION_COMPONENTS, cnd["centroid"], cnd["scale"])
