@@ -50,7 +50,9 @@ def test_remote_evaluation_matches_local_seed_for_seed(served, tiny_run):
     before = server.connections_total
     two = evaluate(RemotePolicy(url), workers=2, **{**kw, "make_env": RecordingLineEnv})
     assert _episodes(two) == _episodes(local)
-    assert server.connections_total - before >= 3  # this process + one per worker
+    # this process, plus one connection per worker that ran an episode: a worker still starting
+    # (spawn imports torch, ~4 s) may find every fast LineEnv episode taken by the other
+    assert server.connections_total - before >= 2
 
 
 def test_remote_evaluation_on_the_benchmark_matches_local(tmp_path):
