@@ -112,7 +112,7 @@ def _fake_episode(env, seed, *, noise=0.0, perturb=0.0):
         "agent_pos": np.full((t, 13), seed, np.float32),
         "gravity": np.tile(np.float32([0, 0, -1]), (t, 1)),
         "action": np.full((t, 10), seed, np.float32),
-        "state": np.full((t, 14), seed, np.float32),
+        "state": np.full((t, *env.observation_space["state"].shape), seed, np.float32),
     }
     info = {
         "instruction": f"fake {seed}",
@@ -255,3 +255,21 @@ def test_bad_inputs(tmp_path: Path, store2: Path) -> None:
     with pytest.raises(ValueError, match="exists and is not empty; nothing was changed"):
         main(_args(store2))
     assert not (tmp_path / "x.zarr").exists()
+
+
+def test_a_store_of_several_tasks_is_collected_without_state(tmp_path: Path) -> None:
+    """data/state is 7 wide per object, so tasks differ: appending another task with it is
+    refused before any episode runs, naming --no-state; with --no-state the store holds both."""
+    out = tmp_path / "multi.zarr"
+    assert main(_args(out, episodes=1)) == 0
+    with pytest.raises(ValueError, match="--no-state"):
+        main(_args(out, task="stack_blocks", episodes=1, append=True))
+    assert ReplayStore.open(out).n_episodes == 1
+
+    multi = tmp_path / "multi_nostate.zarr"
+    assert main(_args(multi, episodes=1, state=False)) == 0
+    assert main(_args(multi, task="stack_blocks", episodes=1, append=True, state=False)) == 0
+    store = ReplayStore.open(multi)
+    assert store.n_episodes == 2 and "state" not in store.keys()
+    assert store.attrs["task"] == "multi" and store.attrs["tasks"] == [TASK, "stack_blocks"]
+    assert store.attrs["state"] is False

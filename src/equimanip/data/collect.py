@@ -69,6 +69,9 @@ class Args:
     gripper_points: bool = True  # False: drop the gripper's own points from the cloud
     point_rgb: bool = False  # also store each cloud point's colour (data/point_rgb)
     wrist_rgb: bool = True  # also store the 84x84 wrist image (needs GL: MUJOCO_GL=egl)
+    # False: leave out data/state (object poses, 7 per object: its width differs between tasks,
+    # so a store of several tasks, built by --append, is collected without it)
+    state: bool = True
     progress: bool = True  # show a progress bar
 
     def __post_init__(self) -> None:
@@ -213,6 +216,7 @@ _DATA_SETTINGS = (
     "gripper_points",
     "point_rgb",
     "wrist_rgb",
+    "state",
 )
 
 
@@ -231,13 +235,13 @@ def _check_append_matches(old, args: Args, mode: str = "append") -> None:
                 f"{mode}: {field}={value!r} but {str(args.out)!r} was collected with "
                 f"{field}={attrs[field]!r}; pass --{field.replace('_', '-')} to match"
             )
-    optional = {"wrist_rgb": args.wrist_rgb, "point_rgb": args.point_rgb}
+    optional = {"wrist_rgb": args.wrist_rgb, "point_rgb": args.point_rgb, "state": args.state}
     expected = {k for k in RECORDED_OBS_KEYS if optional.get(k, True)} | {"action"}
     if set(old.keys()) != expected:
         raise ValueError(
             f"{mode}: {str(args.out)!r} has keys {old.keys()}, new episodes would have "
-            f"{sorted(expected)} (another --wrist-rgb / --point-rgb, or a store from an older "
-            "collector): collect into a new store"
+            f"{sorted(expected)} (another --wrist-rgb / --point-rgb / --state, or a store from an "
+            "older collector): collect into a new store"
         )
     for name in ("instructions", "keyframes"):
         if getattr(old, "keyframes_global" if name == "keyframes" else name) is None:
@@ -302,6 +306,7 @@ def _attrs(args: Args, lists: dict[str, list]) -> dict:
         "gripper_points": args.gripper_points,
         "point_rgb": args.point_rgb,
         "wrist_rgb": args.wrist_rgb,
+        "state": args.state,
         "noise": args.noise,
         "perturb": args.perturb,
         "start_noise": args.start_noise,
@@ -310,6 +315,16 @@ def _attrs(args: Args, lists: dict[str, list]) -> dict:
         "keyframe_convention": "global step t whose action a_t reaches an expert waypoint",
         "equimanip_version": _version(),
     }
+
+
+def _check_state_width(store, state: np.ndarray, args: Args) -> None:
+    held = store.spec("state")[1] if "state" in store else None
+    if held is not None and tuple(held) != tuple(state.shape[1:]):
+        raise ValueError(
+            f"data/state of this {args.task} episode is {state.shape[1]} wide (7 per object) but "
+            f"{str(args.out)!r} holds {held[0]}-wide states (another task or layout): collect a "
+            "store of several tasks with --no-state; the store is unchanged"
+        )
 
 
 def main(args: Args) -> int:
@@ -391,6 +406,10 @@ def main(args: Args) -> int:
                 failed += 1
             else:
                 arrays, info = res
+                if not args.state:
+                    arrays.pop("state", None)
+                elif kept or old is not None:  # the width is 7 per object: tasks differ
+                    _check_state_width(ReplayStore.open(out), arrays["state"], args)
                 for key, value in (
                     ("seeds", seed),
                     ("tasks", args.task),
