@@ -22,7 +22,7 @@ RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
 DP3_FLAGS := --lr 3e-4
 EQUIBOT_FLAGS := --lr 1e-3 --compile
 
-.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow
+.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow repro-equact
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -30,6 +30,12 @@ $(STAMP): pyproject.toml
 	# pinned CPU build from the local disk; pyproject says torch>=2.3 so GPU users bring their own
 	$(BIN)/pip install --quiet torch==2.13.0
 	$(BIN)/pip install --quiet -e '.[dev]'
+	# the viewer's browser test opens the page in Chromium (Debian's package); where it cannot be
+	# installed (no root, no apt) that one test is skipped and says why
+	command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	  { apt-get install -y -q chromium >/dev/null 2>&1 || \
+	    { apt-get update -q >/dev/null 2>&1 && apt-get install -y -q chromium >/dev/null 2>&1; }; }; } || \
+	  echo "chromium not installed: tests/view's browser test will be skipped"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -37,7 +43,8 @@ install: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -p no:cacheprovider -n 2 tests
 
-# the equivariance table of every layer, then collect -> train dp3 -> evaluate (about 15 min)
+# the equivariance table of every layer, then collect -> train dp3 and EquiBot side by side (a
+# fixed number of steps each) -> evaluate in canonical and se3 -> table and GIFs (about 15 min)
 demo: $(STAMP)
 	$(EQ) check
 	$(EQ) demo
@@ -50,7 +57,7 @@ bench: $(STAMP)
 	$(EQ) bench ops --threads 1
 	$(EQ) bench env
 
-repro: repro-envs repro-baselines repro-equibot repro-e3flow
+repro: repro-envs repro-baselines repro-equibot repro-e3flow repro-equact
 
 # symmetry of every task (10 random g per setting) and expert success over 100 seeds
 repro-envs: $(STAMP)
@@ -102,4 +109,26 @@ repro-e3flow: $(RUNS)/pick_place_10_wrist.zarr
 	for p in e3flow sdp; do \
 	  $(EQ) eval --run $(RUNS)/$${p}_pick_place --settings canonical,se3,sim3 \
 	    --episodes $(E3FLOW_EPISODES) --workers 2 --no-progress || exit 1; \
+	done
+
+# EquAct: one model for all six tasks (10 canonical demonstrations each, point colours: the tasks
+# name their targets by colour; no data/state, whose width differs between tasks), MiniLM
+# instruction features (the optional `language` extra), 60 minutes, 50 episodes per task and setting
+MINUTES_EQUACT ?= 60
+EQUACT_EPISODES ?= 50
+ALL_TASKS := pick_place stack_blocks peg_insert press_button open_drawer slope_store
+$(RUNS)/multi6_10_rgb.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.py src/equimanip/data/collect.py
+	rm -rf $@
+	for task in $(ALL_TASKS); do \
+	  $(EQ) collect --task $$task --episodes 10 --point-rgb --no-wrist-rgb --no-state --append \
+	    --no-progress --out $@ || exit 1; \
+	done
+
+repro-equact: $(RUNS)/multi6_10_rgb.zarr
+	$(BIN)/pip install --quiet -e '.[language]'
+	OMP_NUM_THREADS=1 $(EQ) train --policy equact --preset cpu --batch-size 8 --lr 5e-4 --warmup 200 \
+	  --no-progress --data $< --out $(RUNS)/equact_multi6 --minutes $(MINUTES_EQUACT)
+	for task in $(ALL_TASKS); do \
+	  $(EQ) eval --run $(RUNS)/equact_multi6 --task $$task --settings canonical,se3,sim3 \
+	    --episodes $(EQUACT_EPISODES) --workers 2 --no-progress || exit 1; \
 	done

@@ -1,149 +1,629 @@
-"""``equimanip demo``: the main job, end to end on 2 CPU cores in about 15 minutes.
+"""``equimanip demo``: the project's point in about 15 minutes on 2 CPU cores.
 
 1. collect ``demos`` canonical demonstrations of ``task`` with the scripted expert
    (``<out>/demos.zarr``);
-2. train ``dp3`` (CPU preset) for ``minutes`` minutes (``<out>/dp3``; an interrupted run resumes);
-3. evaluate the EMA policy in ``settings`` (default canonical and se3) on seeds disjoint from the
-   demonstrations' (``<out>/eval``: results.json, results.md, success_rate.png);
-4. print the table.
+2. train every policy of ``policies`` (default dp3 and EquiBot) on those same demonstrations, side
+   by side in child processes (``equimanip train``, one torch thread each, at most ``jobs`` at a
+   time), each for a fixed number of STEPS (``--dp3-steps``, ``--equibot-steps``, ...): a busy
+   machine takes longer but trains the same (``<out>/<policy>``; an interrupted run resumes;
+   its output in ``<out>/logs/train_<policy>.log``);
+3. evaluate each in ``settings`` (default canonical and se3) on seeds disjoint from the
+   demonstrations' (``<out>/eval/<policy>``: results.json, results.md, success_rate.png);
+4. record one ``gif_setting`` episode of each (``<out>/<policy>_se3.gif``: the evaluation's
+   first seed);
+5. print the side-by-side table (rows: policies, columns: settings) and write it to
+   ``<out>/results.md``.
 
-Each step is skipped when its output already exists (``--force`` redoes all of them).
+The estimate printed at the start comes from the speeds below; a second one, from the speeds
+the trainings measure, follows once each has logged a few dozen steps, then one a minute.
+
+Each step is skipped when its output exists and is up to date: the store through collect's
+``--resume`` (a store a killed demo left half-collected is finished); a run whose newest
+checkpoint reached its steps and whose policy was exported after it (fewer steps: resumed,
+``--steps`` extends it); an evaluation or GIF whose record in ``<out>/.stamps`` names the same
+request and the same exported policy. ``--force`` removes the store and the selected policies'
+outputs first.
+
+Default steps (2026-12-17): speeds measured with one torch thread, batch 32, 256-point clouds,
+on this 2-core machine while two other trainings loaded it, as steps per CPU-second (dp3 3.08,
+EquiBot 1.37), then scaled to an idle machine by the ratio of those same numbers to the ones the
+repro runs logged beside one another, one core each (dp3 4.7-5.4, EquiBot 2.0-2.3 steps/s,
+docs/results.md): x1.6. So dp3 ~4.9 and EquiBot ~2.2 steps/s side by side: EquiBot's 1,500
+steps take ~11.4 min, dp3's 3,000 ~10.2 min; collecting takes ~0.3 min, evaluating 2 x 2 x 20
+episodes ~2.3 min (a 120-step episode took 6 CPU-s loaded), the two GIFs ~0.4 min: ~15 min.
+EquiBot at 1,500 steps scored 19/40 canonical in docs/equibot.md (the preset's 10-minute row);
+dp3 is the non-equivariant baseline that does nothing once the scene moves. E3Flow and SDP
+(``--policies e3flow,sdp``) use docs/e3flow.md's step times, and the Makefile's repro-e3flow
+recipe.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-__all__ = ["Args", "main"]
+from ._train_jobs import DemoError, TrainJob, makespan, run_jobs
+
+__all__ = ["RECIPES", "Args", "DemoError", "Recipe", "main", "side_by_side_table"]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How the demo trains and times one policy: the Makefile's RECIPE (cpu preset, batch 32,
+    warm-up 200) plus the policy's own ``lr`` and ``flags``; ``steps_per_s``: its training speed
+    (one thread, beside another training, idle 2-core machine); ``episode_s``: seconds per
+    evaluation episode (one thread)."""
+
+    lr: float
+    steps_per_s: float
+    episode_s: float
+    flags: tuple[str, ...] = ()
+
+
+# a policy is in the demo when it has a recipe here and a ``<name>_steps`` field in Args
+RECIPES: dict[str, Recipe] = {
+    "dp3": Recipe(lr=3e-4, steps_per_s=4.9, episode_s=3.0),
+    "equibot": Recipe(lr=1e-3, steps_per_s=2.2, episode_s=3.0),
+    "e3flow": Recipe(lr=1e-3, steps_per_s=1.0, episode_s=6.0),
+    "sdp": Recipe(
+        lr=1e-3,
+        steps_per_s=1.25,
+        episode_s=4.0,
+        flags=("--set", 'scheduler.kind="ddim"', "--set", "scheduler.num_inference_steps=10"),
+    ),
+}
+WARMUP = 200
+CKPT_EVERY = 200
+LOG_EVERY = 20
+# seconds, idle machine: collect start-up and per demonstration, evaluation start-up (workers
+# spawn and load), one GIF's rendering beyond its episode (~120 frames at ~50 ms)
+COLLECT_START_S, COLLECT_DEMO_S = 6.0, 1.5
+EVAL_START_S = 12.0
+GIF_RENDER_S = 6.0
 
 
 @dataclass(kw_only=True)
 class Args:
-    """Collect -> train dp3 -> evaluate, skipping steps whose output exists.
+    """Collect -> train the policies side by side for fixed steps -> evaluate -> GIFs -> table
+    (each step skipped when its output is up to date)."""
 
-    out: demo directory; task: built-in task; demos: canonical demonstrations to collect;
-    n_points: point-cloud size; minutes: dp3 training budget; batch_size: training batch;
-    settings: comma-separated evaluation settings; episodes: evaluation episodes per setting;
-    workers: evaluation processes; seed: training seed; force: redo every step.
-    """
-
-    out: Path = Path("runs/demo")
-    task: str = "pick_place"
-    demos: int = 10
-    n_points: int = 256
-    minutes: float = 7.0
-    batch_size: int = 32
-    settings: str = "canonical,se3"
-    episodes: int = 20
-    workers: int = 2
-    seed: int = 0
-    force: bool = False
-    progress: bool = True
+    out: Path = Path("runs/demo")  # demo directory
+    task: str = "pick_place"  # built-in task
+    demos: int = 10  # canonical demonstrations to collect
+    n_points: int = 256  # point-cloud size (cropped above the table)
+    policies: str = "dp3,equibot"  # trained side by side (of dp3, equibot, e3flow, sdp)
+    dp3_steps: int = 3000  # dp3's training steps
+    equibot_steps: int = 1500  # EquiBot's training steps
+    e3flow_steps: int = 650  # E3Flow's training steps
+    sdp_steps: int = 800  # SDP's training steps
+    batch_size: int = 32  # training batch
+    preset: str = "cpu"  # policy sizes (cpu; tiny for tests)
+    jobs: int = 2  # trainings at a time (one core and one torch thread each)
+    settings: str = "canonical,se3"  # comma-separated evaluation settings
+    episodes: int = 20  # evaluation episodes per setting
+    workers: int = 2  # evaluation processes
+    max_steps: int | None = None  # cap on each evaluated / recorded episode (default: the task's)
+    gifs: bool = True  # record one episode of each policy in gif_setting
+    gif_setting: str = "se3"  # the GIFs' setting
+    seed: int = 0  # training seed
+    force: bool = False  # redo every step
+    progress: bool = True  # progress bars (collect, evaluate)
+    minutes: float | None = None  # removed: the demo trains fixed steps (refused when given)
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
-        if self.demos < 1:
-            raise ValueError(f"demos={self.demos} must be >= 1")
-        if not self.minutes > 0:
-            raise ValueError(f"minutes={self.minutes} must be > 0")
-        if self.episodes < 1:
-            raise ValueError(f"episodes={self.episodes} must be >= 1")
-        for name in ("n_points", "batch_size", "workers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        if self.seed < 0:
-            raise ValueError(f"seed={self.seed} must be >= 0")
-        if not [s for s in self.settings.split(",") if s.strip()]:
-            raise ValueError(f"settings={self.settings!r} names no setting")
+        if self.minutes is not None:
+            raise ValueError(
+                f"minutes={self.minutes}: the demo trains a fixed number of steps (so a busy "
+                "machine trains the same, only slower); set --dp3-steps / --equibot-steps"
+            )
+        for name, low in _INT_MIN:
+            if getattr(self, name) < low:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
+        for name in RECIPES:
+            if getattr(self, f"{name}_steps") < 1:
+                raise ValueError(f"{name}_steps={getattr(self, f'{name}_steps')} must be >= 1")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps={self.max_steps} must be >= 1 (or unset: the task's)")
+        self.policy_names = _parse_list("policies", self.policies, tuple(RECIPES))
+        from equimanip.commands.train import PRESETS
+        from equimanip.envs import SETTINGS, TASKS
+
+        self.setting_names = _parse_list("settings", self.settings, SETTINGS)
+        if self.gif_setting not in SETTINGS:
+            raise ValueError(f"gif_setting={self.gif_setting!r} must be one of {SETTINGS}")
+        if self.task not in TASKS:
+            raise ValueError(f"task={self.task!r} must be one of {sorted(TASKS)}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset={self.preset!r} must be one of {PRESETS}")
+        if self.out.exists() and not self.out.is_dir():
+            raise ValueError(f"out={str(self.out)!r} is a file, not a directory")
+
+    def steps_of(self, policy: str) -> int:
+        return int(getattr(self, f"{policy}_steps"))
+
+
+_INT_MIN = (
+    ("demos", 1),
+    ("n_points", 1),
+    ("batch_size", 1),
+    ("jobs", 1),
+    ("episodes", 1),
+    ("workers", 1),
+    ("seed", 0),
+)
+
+
+def _parse_list(field: str, text: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
+    """Comma-separated names, each in ``allowed``, none twice; ValueError naming the field."""
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    if not names:
+        raise ValueError(f"{field}={text!r} names none of {allowed}")
+    bad = [n for n in names if n not in allowed]
+    if bad:
+        raise ValueError(f"{field}={text!r}: {bad} not among {allowed}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"{field}={text!r} names one twice")
+    return names
 
 
 def _say(msg: str) -> None:
     print(f"[demo] {msg}", file=sys.stderr, flush=True)
 
 
-def main(args: Args) -> int:
-    """Run the pipeline; returns 0 on success (1 when collection kept too few episodes)."""
-    from equimanip.commands import train as train_cli
+def _min(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min"
+
+
+# ------------------------------------------------------------------------------ where things are
+@dataclass(frozen=True)
+class _Paths:
+    out: Path
+
+    @property
+    def demos(self) -> Path:
+        return self.out / "demos.zarr"
+
+    def run(self, policy: str) -> Path:
+        return self.out / policy
+
+    def eval(self, policy: str) -> Path:
+        return self.out / "eval" / policy
+
+    def gif(self, policy: str, setting: str) -> Path:
+        return self.out / f"{policy}_{setting}.gif"
+
+    def log(self, policy: str) -> Path:
+        return self.out / "logs" / f"train_{policy}.log"
+
+    def stamp(self, kind: str, policy: str) -> Path:
+        return self.out / ".stamps" / f"{kind}_{policy}.json"
+
+    @property
+    def table(self) -> Path:
+        return self.out / "results.md"
+
+
+def remove_outputs(paths: _Paths, policies: tuple[str, ...], gif_setting: str) -> None:
+    """``--force``: remove the store and these policies' runs, evaluations, GIFs, stamps and
+    logs (only those paths: other files in ``out`` stay)."""
+    doomed = [paths.demos, paths.table]
+    for p in policies:
+        doomed += [paths.run(p), paths.eval(p), paths.gif(p, gif_setting), paths.log(p)]
+        doomed += [paths.stamp("eval", p), paths.stamp("gif", p)]
+    for path in doomed:
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+
+
+# ------------------------------------------------------------------------ is a step up to date?
+def trained_steps(run: Path) -> int:
+    """The step of the run's newest complete checkpoint (0 without one)."""
+    from equimanip.train import list_checkpoints
+
+    found = list_checkpoints(run)
+    return found[-1][0] if found else 0
+
+
+def training_done(run: Path, steps: int) -> bool:
+    """The run reached ``steps`` and its policy was exported after its newest checkpoint (a
+    run killed between the two resumes, and exports)."""
+    from equimanip.train import list_checkpoints
+
+    found = list_checkpoints(run)
+    policy = run / "policy" / "config.json"
+    if not found or not policy.is_file():
+        return False
+    step, ckpt = found[-1]
+    return step >= steps and policy.stat().st_mtime_ns >= (ckpt / "state.json").stat().st_mtime_ns
+
+
+def policy_identity(run: Path) -> str | None:
+    """Which export of the run's policy this is (weights' size and modification time)."""
+    weights = run / "policy" / "model.safetensors"
+    try:
+        st = weights.stat()
+    except FileNotFoundError:
+        return None
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
+def stamp_matches(stamp: Path, request: dict[str, Any]) -> bool:
+    """The step recorded in ``stamp`` was made from exactly ``request``."""
+    try:
+        return json.loads(stamp.read_text()) == request
+    except (FileNotFoundError, json.JSONDecodeError):
+        return False
+
+
+def write_stamp(stamp: Path, request: dict[str, Any]) -> None:
+    from equimanip.data._atomic import write_text_atomic
+
+    stamp.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(stamp, json.dumps(request, sort_keys=True))
+
+
+def _eval_request(args: Args, paths: _Paths, policy: str) -> dict[str, Any]:
+    from equimanip.eval import EVAL_SEED_OFFSET
+
+    return {
+        "task": args.task,
+        "settings": list(args.setting_names),
+        "episodes": args.episodes,
+        "max_steps": args.max_steps,
+        "seed_offset": EVAL_SEED_OFFSET,
+        "policy": policy_identity(paths.run(policy)),
+    }
+
+
+def _gif_request(args: Args, paths: _Paths, policy: str) -> dict[str, Any]:
+    from equimanip.eval import EVAL_SEED_OFFSET
+
+    return {
+        "task": args.task,
+        "setting": args.gif_setting,
+        "seed": EVAL_SEED_OFFSET,
+        "max_steps": args.max_steps,
+        "policy": policy_identity(paths.run(policy)),
+    }
+
+
+def eval_done(args: Args, paths: _Paths, policy: str) -> bool:
+    results = paths.eval(policy) / "results.json"  # a partial evaluation goes elsewhere
+    request = _eval_request(args, paths, policy)
+    return results.is_file() and stamp_matches(paths.stamp("eval", policy), request)
+
+
+def gif_done(args: Args, paths: _Paths, policy: str) -> bool:
+    request = _gif_request(args, paths, policy)
+    gif = paths.gif(policy, args.gif_setting)
+    return gif.is_file() and stamp_matches(paths.stamp("gif", policy), request)
+
+
+# --------------------------------------------------------------------------------- the steps
+def _store_keys(args: Args) -> dict[str, bool]:
+    """The optional store keys the selected policies observe (e3flow: the wrist camera)."""
+    from equimanip.commands.train import build_policy_config
+
+    keys: set[str] = set()
+    for name in args.policy_names:
+        keys |= set(build_policy_config(name, args.preset).obs_keys)
+    return {"wrist_rgb": "wrist_rgb" in keys, "point_rgb": "point_rgb" in keys}
+
+
+def _collect(args: Args, paths: _Paths) -> None:
     from equimanip.data import collect
-    from equimanip.eval import cli as eval_cli
-    from equimanip.eval._report import markdown_table
-    from equimanip.train import find_latest_checkpoint
 
-    t0 = time.perf_counter()
-    out = args.out
-    demos, run, ev = out / "demos.zarr", out / "dp3", out / "eval"
-    if args.force and out.exists():
-        for p in (demos, run, ev):
-            shutil.rmtree(p, ignore_errors=True)
-    out.mkdir(parents=True, exist_ok=True)
-
-    # always through --resume: a complete store is kept as it is, and one a killed demo left
+    # always through resume: a complete store is kept as it is, and one a killed demo left
     # half-collected is finished (a store that merely exists may hold fewer demonstrations)
-    _say(f"1/3 collect: {args.demos} canonical {args.task} demonstrations -> {demos}")
     rc = collect.main(
         collect.Args(
             task=args.task,
             setting="canonical",
             episodes=args.demos,
-            out=demos,
+            out=paths.demos,
             n_points=args.n_points,
-            table_points=False,  # objects + gripper: what dp3 learns from fastest here
-            wrist_rgb=False,
+            table_points=False,  # objects + gripper: what the policies learn from fastest here
             progress=args.progress,
             resume=True,
+            seed=0,
+            **_store_keys(args),
         )
     )
     if rc != 0:
-        _say("collect kept fewer episodes than asked; stopping")
-        return rc
-
-    if (run / "policy" / "config.json").is_file():
-        _say(f"2/3 train: {run / 'policy'} exists, skipped")
-    else:
-        _say(f"2/3 train: dp3 (cpu preset) for {args.minutes:g} min -> {run}")
-        train_cli.main(
-            train_cli.Args(
-                policy="dp3",
-                data=demos,
-                out=run,
-                minutes=args.minutes,
-                preset="cpu",
-                batch_size=args.batch_size,
-                resume=find_latest_checkpoint(run) is not None,
-                device="cpu",
-                seed=args.seed,
-                warmup=200,
-                lr=3e-4,
-                ckpt_every=200,
-                log_every=20,
-                progress=args.progress,
-            )
+        raise DemoError(
+            f"collect kept fewer than demos={args.demos} successful {args.task} episodes "
+            f"in {str(paths.demos)!r}"
         )
 
-    if (ev / "results.json").is_file():
-        _say(f"3/3 eval: {ev / 'results.json'} exists, skipped")
-        import json
 
-        res = json.loads((ev / "results.json").read_text())
-        print(markdown_table(res))
-    else:
-        _say(f"3/3 eval: {args.settings} x {args.episodes} episodes, {args.workers} workers")
-        eval_cli.main(
-            eval_cli.Args(
+def train_command(args: Args, paths: _Paths, policy: str, resume: bool) -> list[str]:
+    """``equimanip train`` argv of ``policy``'s run (the Makefile's RECIPE, no compilation:
+    it costs minutes of the demo's budget)."""
+    recipe = RECIPES[policy]
+    cmd = [
+        sys.executable,
+        "-m",
+        "equimanip",
+        "train",
+        "--policy",
+        policy,
+        "--data",
+        str(paths.demos),
+        "--out",
+        str(paths.run(policy)),
+        "--steps",
+        str(args.steps_of(policy)),
+        "--preset",
+        args.preset,
+        "--batch-size",
+        str(args.batch_size),
+        "--warmup",
+        str(WARMUP),
+        "--lr",
+        repr(recipe.lr),
+        "--seed",
+        str(args.seed),
+        "--device",
+        "cpu",
+        "--ckpt-every",
+        str(CKPT_EVERY),
+        "--log-every",
+        str(LOG_EVERY),
+        "--no-progress",
+        *recipe.flags,
+    ]
+    return cmd + (["--resume"] if resume else [])
+
+
+def _train_jobs(args: Args, paths: _Paths) -> list[TrainJob]:
+    jobs = []
+    for p in args.policy_names:
+        run, steps = paths.run(p), args.steps_of(p)
+        if training_done(run, steps):
+            continue
+        start = trained_steps(run)
+        jobs.append(
+            TrainJob(
+                name=p,
+                cmd=train_command(args, paths, p, resume=start > 0),
                 run=run,
-                task=args.task,
-                settings=args.settings,
-                episodes=args.episodes,
-                workers=args.workers,
-                out=ev,
-                progress=args.progress,
+                log=paths.log(p),
+                steps=steps,
+                start_step=start,
+                steps_per_s=RECIPES[p].steps_per_s,
+                env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},  # one core each
             )
         )
-    _say(f"done in {(time.perf_counter() - t0) / 60:.1f} min; chart: {ev / 'success_rate.png'}")
+    return jobs
+
+
+def _eval_seconds(args: Args, policy: str) -> float:
+    episodes = args.episodes * len(args.setting_names)
+    return EVAL_START_S + RECIPES[policy].episode_s * episodes / args.workers
+
+
+def _gif_seconds(policy: str) -> float:
+    return RECIPES[policy].episode_s + GIF_RENDER_S
+
+
+def _plan(args: Args, paths: _Paths, jobs: list[TrainJob]) -> tuple[str, float]:
+    """What is left to do, said in one line with its estimated time on an idle machine, and
+    the estimated seconds of the work after the training (evaluations, GIFs)."""
+    retrain = {j.name for j in jobs}
+    evals = [p for p in args.policy_names if p in retrain or not eval_done(args, paths, p)]
+    gifs = [p for p in args.policy_names if p in retrain or not gif_done(args, paths, p)]
+    gifs = gifs if args.gifs else []
+    eval_s = sum(_eval_seconds(args, p) for p in evals)
+    gif_s = sum(_gif_seconds(p) for p in gifs)
+    collect_s = 0.0 if paths.demos.exists() else COLLECT_START_S + COLLECT_DEMO_S * args.demos
+    each = [(j.steps - j.start_step) / j.steps_per_s for j in jobs]
+    train_s = makespan(each, args.jobs)
+    parts = []
+    if collect_s:
+        parts.append(f"collect {args.demos} demonstrations (~{_min(collect_s)})")
+    if jobs:
+        said = ", ".join(
+            f"{j.name} to {j.steps:,} steps (~{_min(s)} at ~{j.steps_per_s:g} steps/s)"
+            for j, s in zip(jobs, each)
+        )
+        parts.append(f"train {said}{_side_by_side(args, jobs)} (~{_min(train_s)})")
+    if evals:
+        parts.append(
+            f"evaluate {', '.join(evals)} in {', '.join(args.setting_names)} x "
+            f"{args.episodes} episodes (~{_min(eval_s)})"
+        )
+    if gifs:
+        parts.append(f"GIFs of {', '.join(gifs)} (~{_min(gif_s)})")
+    total = collect_s + train_s + eval_s + gif_s
+    line = "; ".join(parts) if parts else "nothing left to do"
+    return f"{line}: ~{_min(total)} in all on an idle 2-core machine", eval_s + gif_s
+
+
+def _side_by_side(args: Args, jobs: list[TrainJob]) -> str:
+    return f", {min(args.jobs, len(jobs))} at a time" if len(jobs) > 1 else ""
+
+
+def _evaluate(args: Args, paths: _Paths, policy: str) -> None:
+    from equimanip.eval import evaluate
+
+    res = evaluate(
+        paths.run(policy),
+        args.task,
+        settings=args.setting_names,
+        episodes=args.episodes,
+        workers=args.workers,
+        out_dir=paths.eval(policy),
+        max_steps=args.max_steps,
+        progress=args.progress,
+    )
+    write_stamp(paths.stamp("eval", policy), _eval_request(args, paths, policy))
+    rates = ", ".join(f"{s} {r['successes']}/{r['episodes']}" for s, r in res["settings"].items())
+    _say(f"3/4 evaluate {policy}: {rates} ({res['seconds']:.0f} s)")
+
+
+def record_gif(
+    run: Path,
+    task: str,
+    setting: str,
+    seed: int,
+    out: Path,
+    *,
+    max_steps: int | None = None,
+    label: str | None = None,
+) -> bool:
+    """One episode of the run's policy in ``setting`` from seed ``seed`` (the evaluator's
+    controller and seeding, one torch thread as in its workers) -> the GIF ``out``; success."""
+    import torch
+
+    from equimanip.envs import make
+    from equimanip.envs.render import record_rollout, save_gif
+    from equimanip.eval import controller_for, env_kwargs_for, load_for_eval
+
+    policy, info = load_for_eval(run)
+    env = make(task, setting=setting, seed=seed, **env_kwargs_for(policy, info))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        ctrl = controller_for(policy, seed)
+        ctrl.reset()
+        frames, ok = record_rollout(env, seed, ctrl.act, max_steps=max_steps, label=label)
+    finally:
+        torch.set_num_threads(threads)
+        env.close()
+    save_gif(frames, out)
+    return ok
+
+
+def _gif(args: Args, paths: _Paths, policy: str) -> None:
+    from equimanip.eval import EVAL_SEED_OFFSET
+
+    out = paths.gif(policy, args.gif_setting)
+    ok = record_gif(
+        paths.run(policy),
+        args.task,
+        args.gif_setting,
+        EVAL_SEED_OFFSET,
+        out,
+        max_steps=args.max_steps,
+        label=f"{policy} ({trained_steps(paths.run(policy)):,} steps)",
+    )
+    write_stamp(paths.stamp("gif", policy), _gif_request(args, paths, policy))
+    _say(
+        f"4/4 GIF {policy}: {args.gif_setting} seed {EVAL_SEED_OFFSET}, "
+        f"{'success' if ok else 'no success'} -> {out}"
+    )
+
+
+# --------------------------------------------------------------------------------- the table
+def _cell(row: dict[str, Any] | None) -> str:
+    if not row or not row.get("episodes"):
+        return "–"
+    k, n = int(row["successes"]), int(row["episodes"])
+    return f"{k}/{n} ({100 * k / n:.0f}%)"
+
+
+def side_by_side_table(
+    rows: list[tuple[str, int, dict[str, Any] | None]], settings: tuple[str, ...]
+) -> str:
+    """Markdown table: one row per ``(policy, steps trained, evaluate() results or None)``,
+    one column per setting with ``successes/episodes (rate%)`` (– where none finished)."""
+    lines = [
+        "| policy | steps | " + " | ".join(settings) + " |",
+        "|---|---:|" + "---:|" * len(settings),
+    ]
+    for name, steps, res in rows:
+        per = (res or {}).get("settings", {})
+        partial = " (partial)" if res and res.get("partial") else ""
+        cells = " | ".join(_cell(per.get(s)) for s in settings)
+        lines.append(f"| {name}{partial} | {steps:,} | {cells} |")
+    return "\n".join(lines) + "\n"
+
+
+def _report(args: Args, paths: _Paths, seconds: float) -> str:
+    from equimanip.eval import EVAL_SEED_OFFSET
+
+    rows = []
+    for p in args.policy_names:
+        results = paths.eval(p) / "results.json"
+        res = json.loads(results.read_text()) if results.is_file() else None
+        rows.append((p, trained_steps(paths.run(p)), res))
+    text = [
+        f"# equimanip demo: `{args.task}`",
+        "",
+        f"{args.demos} canonical demonstrations; each policy trained on them (preset "
+        f"`{args.preset}`, batch {args.batch_size}, one core each); {args.episodes} evaluation "
+        f"episodes per setting (seeds {EVAL_SEED_OFFSET}+, disjoint from the demonstrations'; "
+        f"95% Wilson intervals in eval/<policy>/results.md).",
+        "",
+        side_by_side_table(rows, args.setting_names),
+    ]
+    gifs = [p for p in args.policy_names if paths.gif(p, args.gif_setting).is_file()]
+    if args.gifs and gifs:
+        text.append(
+            f"One `{args.gif_setting}` episode (seed {EVAL_SEED_OFFSET}) of each: "
+            + ", ".join(f"[{p}]({paths.gif(p, args.gif_setting).name})" for p in gifs)
+            + "\n"
+        )
+    text.append(
+        f"`equimanip demo` took {seconds / 60:.1f} min this time (up-to-date steps skipped).\n"
+    )
+    return "\n".join(text)
+
+
+# ---------------------------------------------------------------------------------- main
+def main(args: Args) -> int:
+    """Run the pipeline; returns 0. A step that fails raises (DemoError, EvaluationError,
+    ValueError) naming the step; the steps done before it are kept and skipped by a rerun."""
+    from equimanip.data._atomic import write_text_atomic
+
+    t0 = time.perf_counter()
+    paths = _Paths(args.out)
+    if args.force:
+        remove_outputs(paths, args.policy_names, args.gif_setting)
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    jobs = _train_jobs(args, paths)
+    plan, tail_s = _plan(args, paths, jobs)
+    _say(f"plan: {plan} (the steps are fixed: a busy machine takes longer and trains the same)")
+
+    _say(f"1/4 collect: {args.demos} canonical {args.task} demonstrations -> {paths.demos}")
+    _collect(args, paths)
+
+    for p in args.policy_names:
+        if p not in {j.name for j in jobs}:
+            _say(
+                f"2/4 train {p}: {paths.run(p)} has {trained_steps(paths.run(p)):,} steps "
+                f"(>= {args.steps_of(p):,}), skipped"
+            )
+    if jobs:
+        _say(f"2/4 train: {', '.join(j.name for j in jobs)}{_side_by_side(args, jobs)}")
+        run_jobs(jobs, slots=args.jobs, say=_say, tail_s=tail_s)
+
+    for p in args.policy_names:
+        if eval_done(args, paths, p):
+            _say(f"3/4 evaluate {p}: {paths.eval(p) / 'results.json'} is up to date, skipped")
+        else:
+            _evaluate(args, paths, p)
+
+    if args.gifs:
+        for p in args.policy_names:
+            if gif_done(args, paths, p):
+                _say(f"4/4 GIF {p}: {paths.gif(p, args.gif_setting)} is up to date, skipped")
+            else:
+                _gif(args, paths, p)
+
+    report = _report(args, paths, time.perf_counter() - t0)
+    write_text_atomic(paths.table, report)
+    print(report)
+    _say(f"done in {_min(time.perf_counter() - t0)}; table: {paths.table}")
     return 0
 
 

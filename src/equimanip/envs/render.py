@@ -10,12 +10,13 @@ flag are written in the top-left corner.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Args", "main", "rollout_frames", "save_gif"]
+__all__ = ["Args", "main", "record_rollout", "rollout_frames", "save_gif"]
 
 
 @dataclass(kw_only=True)
@@ -105,6 +106,53 @@ def rollout_frames(
         if terminated or truncated or expert.done:
             break
     return frames, u.is_success()
+
+
+def record_rollout(
+    env,
+    seed: int,
+    act: Callable[[dict], np.ndarray],
+    *,
+    camera: str = "front",
+    width: int = 256,
+    height: int = 256,
+    max_steps: int | None = None,
+    caption: bool = True,
+    label: str | None = None,
+) -> tuple[list[np.ndarray], bool]:
+    """Roll out any action source from ``env.reset(seed=seed)``; frames (h, w, 3) uint8 and
+    the task's success at the end.
+
+    act(obs) -> action (10,), world frame: a policy's rollout controller (``ctrl.act``, reset
+    by the caller), a stub. The episode ends when the env terminates (success) or truncates
+    (its time limit), or after ``max_steps`` control steps. The first frame shows the state
+    after reset, then one frame after each step; ``label`` is written above the caption.
+    """
+    u = env.unwrapped
+    if camera not in u.camera_names:
+        raise ValueError(f"camera must be one of {u.camera_names}, got {camera!r}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps=}")
+    obs, _ = env.reset(seed=seed)
+    head = [label] if label else []
+
+    def frame(t: int) -> np.ndarray:
+        f = u.render(camera=camera, width=width, height=height)
+        if caption:
+            ok = "  success" if u.is_success() else ""
+            lines = [*head, u.instruction, f"{u.task.name} / {u.setting}  step {t}{ok}"]
+            f = _caption(f, lines)
+        return f
+
+    frames = [frame(0)]
+    t = 0
+    while max_steps is None or t < max_steps:
+        obs, _, terminated, truncated, _ = env.step(act(obs))
+        t += 1
+        frames.append(frame(t))
+        if terminated or truncated:
+            break
+    return frames, bool(u.is_success())
 
 
 def save_gif(frames: list[np.ndarray], out: Path, fps: float = 10.0) -> Path:
