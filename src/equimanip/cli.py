@@ -38,9 +38,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("equimanip.commands.dataset_export", "a zarr store -> a LeRobot v3.0 dataset"),
     "eval": ("equimanip.eval.cli", "evaluate a run under canonical / se3 / sim3"),
     "serve": ("equimanip.serve.cli", "serve a run to robots over websockets (msgpack + numpy)"),
+    "view": ("equimanip.commands.view", "3-D viewer of a store's episodes (browser, PNG, HTML)"),
     "demo": (
         "equimanip.commands.demo",
-        "the main job: collect, train dp3, evaluate, print the table",
+        "the main job: collect, train dp3 and EquiBot side by side, evaluate, table and GIFs",
     ),
 }
 BENCHES: dict[str, tuple[str, str]] = {
