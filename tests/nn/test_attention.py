@@ -37,21 +37,25 @@ def test_point_to_point_default_block_within_grid_tolerance():
 
 
 def test_attention_weights_sum_to_one():
-    """With identical values on every edge the aggregate equals that value: softmax over k."""
+    """With the same value on every edge the aggregate equals that value: softmax over k.
+
+    conv2 is set to return an invariant constant (only its l = 0 bias), which is the same
+    vector in every edge frame and in the global one.
+    """
     blk = GraphAttentionBlock(2, 1, 4, heads=2, k=4, ffn_activation="gate").double()
     xs, fs, xd, fd = _inputs(2, c_src=4, c_dst=4, lmax=2)
+    v = torch.randn(4, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        for p in blk.conv2.parameters():
+            p.zero_()
+        blk.conv2.fc_m0.bias[:4] = v  # output row (l, m) = (0, 0)
     captured = {}
-
-    def conv2_hook(_mod, _inp, out):  # replace every value by the same tensor
-        v = torch.randn(out.shape[-2:], dtype=out.dtype, generator=torch.Generator().manual_seed(0))
-        captured["v"] = v
-        return v.expand_as(out).clone()
-
-    h = blk.conv2.register_forward_hook(conv2_hook)
     blk.proj.register_forward_hook(lambda _m, inp, _o: captured.setdefault("agg", inp[0]))
     blk(xs, fs, xd, fd)
-    h.remove()
-    torch.testing.assert_close(captured["agg"], captured["v"].expand_as(captured["agg"]))
+    agg = captured["agg"]  # (b, q, M, C)
+    expected = torch.zeros_like(agg)
+    expected[..., 0, :] = v
+    torch.testing.assert_close(agg, expected)
 
 
 def test_defaults_and_repr():
@@ -144,3 +148,100 @@ def test_condition_bad_input():
         plain(xs, fs, xd, fd, cond=torch.zeros(2, 5))
     with pytest.raises(ValueError, match="cond_dim must be an int >= 0"):
         GraphAttentionBlock(2, 1, 4, heads=2, cond_dim=-1)
+
+
+# --- parity with the frozen reference (tests/nn/_so2_reference.py: the block before its CPU
+# speed-up), forward and gradients, on the same parameters
+
+TOL = {torch.float64: 1e-12, torch.float32: 1e-5}
+CASES = {  # lmax, mmax, c_src, c_dst, c_out, heads, k, ffn, cond_dim, destinations
+    "e3flow_like": (2, 2, 4, 4, 8, 4, 5, "gate", 0, "subset"),
+    "equact_like": (2, 1, 8, 8, 8, 2, 5, "gate", 5, "same"),
+    "lmax3_mmax2_s2": (3, 2, 8, 6, 8, 2, 5, "separable_s2", 0, "queries"),
+    "lmax1_queries": (1, 1, 4, 4, 4, 2, 4, "gate", 3, "queries"),
+    "mmax0": (2, 0, 4, 4, 4, 2, 4, "gate", 0, "same"),
+}
+
+
+def _rel_close(actual, expected, tol):
+    """Every entry within tol of `expected`, relative to the tensor's largest entry."""
+    scale = float(expected.detach().abs().max())
+    torch.testing.assert_close(actual, expected, rtol=tol, atol=tol * scale)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_matches_frozen_reference(case, dtype):
+    from _so2_reference import reference_attention
+
+    lmax, mmax, c_src, c_dst, c_out, heads, k, ffn, cond_dim, dst = CASES[case]
+    torch.manual_seed(0)
+    blk = GraphAttentionBlock(
+        lmax, mmax, c_src, c_dst, c_out, heads=heads, k=k, r_max=2.0, ffn_activation=ffn,
+        cond_dim=cond_dim,
+    ).to(dtype)  # fmt: skip
+    xs, fs, xd, fd = _inputs(7, n=10, q=6, c_src=c_src, c_dst=c_dst, lmax=lmax)
+    if dst != "queries":  # destinations among the sources: zero-length (self) edges
+        xd = xs[:, :6].clone() if dst == "subset" else xs.clone()
+        fd = fs[:, : xd.shape[1], :, :c_dst].clone() * 0.5
+    g = torch.Generator().manual_seed(1)
+    cond = torch.randn(2, cond_dim, generator=g, dtype=torch.float64) if cond_dim else None
+    inputs = [t.to(dtype).requires_grad_(True) for t in (xs, fs, xd, fd)]
+    if cond is not None:
+        inputs.append(cond.to(dtype).requires_grad_(True))
+    weight = torch.randn(xd.shape[0], xd.shape[1], (lmax + 1) ** 2, c_out, generator=g).to(dtype)
+
+    def run(fn):
+        xs_, fs_, xd_, fd_, *c = inputs
+        out = fn(blk, xs_, fs_, xd_, fd_, None, c[0] if c else None)
+        grads = torch.autograd.grad((out * weight).sum(), (*inputs, *blk.parameters()))
+        return out, grads
+
+    out, grads = run(lambda blk, *a: blk(*a[:4], idx=a[4], cond=a[5]))
+    ref_out, ref_grads = run(reference_attention)
+    _rel_close(out, ref_out, TOL[dtype])
+    for a, b in zip(grads, ref_grads, strict=True):
+        _rel_close(a, b, TOL[dtype])
+
+
+@pytest.mark.parametrize(("lmax", "mmax"), [(3, 2), (2, 2), (2, 0)])
+def test_edge_frame_gate_is_the_gate_between_the_rotations(lmax, mmax):
+    """_edge_frame_gate(y) = P^T D NormGate(D^T P y), D each edge's (masked) Wigner-D, P the
+    kept rows: the two rotations GraphAttentionBlock leaves out cancel, zero-length edges
+    included."""
+    from equimanip.nn import NormGate, SO2Convolution, edge_frame
+    from equimanip.nn._attention import _edge_frame_gate
+
+    g = torch.Generator().manual_seed(3)
+    e, c = 12, 5
+    conv = SO2Convolution(lmax, mmax, c, c, 4)
+    gate = NormGate(lmax, c).double()
+    torch.nn.init.normal_(gate.gate.weight, generator=g)
+    v = torch.randn(e, 3, generator=g, dtype=torch.float64)
+    v[0] = 0.0  # zero length: only l = 0 passes
+    frame = edge_frame(lmax, v)
+    d = conv.rotate_in(frame)  # (e, K, M)
+    y = torch.randn(e, conv.n_kept, c, generator=g, dtype=torch.float64)
+    y[0, conv.n_l[0] :] = 0.0  # rows m != 0 of a zero-length edge are zero (as in the block)
+    keep = (~frame.degenerate).double()[:, None, None]
+
+    out = torch.cat(_edge_frame_gate(gate, list(y.split(conv.block_rows, -2)), conv.n_l, keep), -2)
+    expected = d @ gate(d.mT @ y)
+    torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12)
+    assert out[1:, 1:].abs().min(dim=-2).values.max() > 1e-3  # rows l >= 1 pass (gated)
+    assert out[0, 1:].abs().max() == 0  # the zero-length edge's do not
+
+
+def test_state_dict_layout_unchanged():
+    """Checkpoints of earlier runs load: the convolutions' parameter names and shapes."""
+    blk = GraphAttentionBlock(2, 1, 4, heads=2, k=4, cond_dim=3)
+    expected = {
+        "fc_m0.weight": (28, 12), "fc_m0.bias": (28,), "fc_m.0.weight": (16, 8),
+        "radial.0.weight": (64, 16), "radial.0.bias": (64,), "radial.2.weight": (64, 64),
+        "radial.2.bias": (64,), "radial.4.weight": (20, 64), "radial.4.bias": (20,),
+    }  # fmt: skip
+    sd = {k: tuple(t.shape) for k, t in blk.state_dict().items()}
+    assert {k[6:]: s for k, s in sd.items() if k.startswith("conv1.")} == expected
+    conv2 = {k[6:]: s for k, s in sd.items() if k.startswith("conv2.")}
+    assert conv2 == {**expected, "fc_m0.weight": (12, 12), "fc_m0.bias": (12,)}
+    assert len(sd) == 38

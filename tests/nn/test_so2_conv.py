@@ -131,3 +131,61 @@ def test_bad_input():
     with pytest.raises(ValueError, match="c_in=0"):
         SO2Convolution(3, 2, 0, 3, 5)
     assert repr(SO2Convolution(3, 2, 4, 3, 5)).splitlines()[1].strip().startswith("lmax=3, mmax=2")
+
+
+@pytest.mark.parametrize(("lmax", "mmax"), [(2, 1), (3, 2), (3, 3), (1, 0)])
+def test_kept_rotation_is_the_kept_rows_of_the_frame(lmax, mmax):
+    """The rows of D that SO2Convolution gathers from the Wigner-D blocks are exactly
+    `rotate_in(edge_frame(...))` (zero-length edges: l = 0 only), in float32 and float64."""
+    _, v, _ = _edges(9, lmax=lmax)
+    conv = SO2Convolution(lmax, mmax, 4, 3, 5)
+    for dtype in (torch.float64, torch.float32):
+        frame = edge_frame(lmax, v.to(dtype))
+        d, degenerate = conv._kept_rotation(v.to(dtype))
+        assert d.dtype == dtype and d.shape == (len(v), conv.n_kept, (lmax + 1) ** 2)
+        torch.testing.assert_close(d, conv.rotate_in(frame), rtol=0, atol=0)
+        torch.testing.assert_close(degenerate, frame.degenerate)
+    assert degenerate[0] and not degenerate[1:].any()
+
+
+# --- parity with the frozen reference (tests/nn/_so2_reference.py: the layer before its CPU
+# speed-up), forward and gradients, on the same parameters
+
+
+def _rel_close(actual, expected, tol):
+    """Every entry within tol of `expected`, relative to the tensor's largest entry."""
+    scale = float(expected.detach().abs().max())
+    torch.testing.assert_close(actual, expected, rtol=tol, atol=tol * scale)
+
+
+TOL = {torch.float64: 1e-12, torch.float32: 1e-5}
+
+
+@pytest.mark.parametrize(
+    ("lmax", "mmax", "extra"), [(2, 1, 3), (2, 2, 0), (3, 2, 4), (1, 1, 0), (3, 0, 2)]
+)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_matches_frozen_reference(lmax, mmax, extra, dtype):
+    from _so2_reference import reference_so2_conv
+
+    x, v, ef = (t.to(dtype) for t in _edges(8, e=20, lmax=lmax))  # edge 0 has length 0
+    for t in (x, v, ef):
+        t.requires_grad_(True)
+    torch.manual_seed(0)
+    conv = SO2Convolution(lmax, mmax, 4, 3, 5, extra_m0_out=extra).to(dtype)
+    g = torch.Generator().manual_seed(1)
+
+    def run(fn):
+        out = fn(conv, x, v, ef) if fn is not None else conv(x, v, ef)
+        outs = out if isinstance(out, tuple) else (out,)
+        weights = [torch.randn(o.shape, generator=g, dtype=dtype) for o in outs]
+        loss = sum((o * w).sum() for o, w in zip(outs, weights))
+        wrt = (x, v, ef, *conv.parameters())
+        return outs, torch.autograd.grad(loss, wrt)
+
+    new_out, new_grad = run(None)
+    g.manual_seed(1)
+    ref_out, ref_grad = run(reference_so2_conv)
+    assert len(new_out) == (2 if extra else 1)
+    for a, b in zip(new_out + new_grad, ref_out + ref_grad, strict=True):
+        _rel_close(a, b, TOL[dtype])

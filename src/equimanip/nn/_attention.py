@@ -11,6 +11,14 @@ language embedding, scales each l > 0 block and shifts l = 0, so the block stays
 Source and destination sets may differ (point -> point with the same set, or point -> query).
 Points (b, n, 3) share one frame; features (b, n, (lmax+1)**2, c) are in that frame's SH basis.
 Equivariant under SE(3): edges use only distances and edge vectors, all gates are invariant.
+
+How it is computed (CPU cost; the same function, to float rounding, as rotating every message
+into its edge frame and back around each convolution): the messages go into their edge frames
+once; both convolutions' mixing and the gate between them (NormGate commutes with the rotation,
+so conv1's rotation back and conv2's rotation in cancel) act there, on SO2Convolution's m-major
+blocks; the values go back to the global frame inside the attention sum, one matmul per
+destination. The convolutions' own forward (which checks its inputs, rotates in and back) is
+not called: the block checks its inputs once, and hooks on conv1 / conv2 do not fire.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ from ._linear import EquivariantLinear, _check_pos_int
 from ._norm import EquivariantRMSNorm
 from ._points import _check_xyz, gather_points, knn
 from ._pool import check_sh_feature
-from ._so2_conv import SO2Convolution, edge_frame
+from ._so2_conv import SO2Convolution
 
 __all__ = ["GaussianRBF", "GraphAttentionBlock"]
 
@@ -185,26 +193,46 @@ class GraphAttentionBlock(nn.Module):
         edge_vec = gather_points(xyz_src, idx) - xyz_dst.unsqueeze(2).to(xyz_src.dtype)
         edge_vec = edge_vec.to(feat_src.dtype)  # (b, q, k, 3) dst -> src
         edge_feat = self.rbf(edge_vec.norm(dim=-1)).to(feat_src.dtype)  # (b, q, k, n_rbf)
-        frame = edge_frame(self.lmax, edge_vec)  # one Wigner-D per edge, shared by both convs
+        # (b, q, k, K, M) kept rows of each edge's D(R), shared by both convolutions
+        d, degenerate = self.conv1._kept_rotation(edge_vec)
 
         hs, hd = self.norm_src(feat_src), self.norm_dst(feat_dst)
-        msg = gather_points(hs, idx)  # (b, q, k, M, c_src)
-        msg0 = msg[..., :1, :] + self.dst_to_msg(hd[..., :1, :]).unsqueeze(2)
-        msg = torch.cat([msg0, msg[..., 1:, :]], dim=-2)
+        # messages in the edge frame, per m block (SO2Convolution's m-major layout); the
+        # destination's invariants join row (l, m) = (0, 0), which every D leaves as it is
+        x0, *rest = (d @ gather_points(hs, idx)).split(self.conv1.block_rows, dim=-2)
+        row0, x0_rest = x0.split([1, x0.shape[-2] - 1], dim=-2)
+        t = self.dst_to_msg(hd[..., :1, :]).unsqueeze(2)  # (b, q, 1, 1, c_src)
+        msg = [torch.cat([row0 + t, x0_rest], dim=-2), *rest]
 
-        hidden, alpha = self.conv1(msg, edge_vec, edge_feat, frame)  # alpha: (b, q, k, H * A)
-        value = self.conv2(self.gate(hidden), edge_vec, edge_feat, frame)  # (b, q, k, M, C)
+        hidden, alpha = self.conv1._mix_blocks(msg, edge_feat)  # alpha: (b, q, k, H * A)
+        # conv1 would rotate back with D^T and conv2 rotate in with D; NormGate commutes with
+        # every D, so it acts in the edge frame and the two rotations cancel (_edge_frame_gate)
+        keep = (~degenerate).to(d.dtype)[..., None, None]  # (b, q, k, 1, 1)
+        hidden = _edge_frame_gate(self.gate, hidden, self.conv1.n_l, keep)
+        value, _ = self.conv2._mix_blocks(hidden, edge_feat)  # edge frame, per m block
         alpha = self.alpha_act(self.alpha_norm(alpha.unflatten(-1, (self.heads, -1))))
         logits = (alpha * self.alpha_dot).sum(-1)  # (b, q, k, H)
         attn = torch.softmax(logits, dim=2)
-        value = value.unflatten(-1, (self.heads, -1))  # (b, q, k, M, H, C/H)
-        agg = torch.einsum("bqkh,bqkmhc->bqmhc", attn, value).flatten(-2)  # (b, q, M, C)
+        agg = self._aggregate(d, attn, torch.cat(value, dim=-2))  # (b, q, M, C)
 
         x = (feat_dst if self.skip is None else self.skip(feat_dst)) + self.proj(agg)
         hidden = self.ffn_in(self.norm_ffn(x))  # (b, q, M, c_ffn)
         if self.ffn_film is not None:  # one invariant modulation per batch element
             hidden = self.ffn_film(hidden, cond[:, None, :])
         return x + self.ffn_out(self.ffn_act(hidden))
+
+    def _aggregate(self, d: Tensor, attn: Tensor, value: Tensor) -> Tensor:
+        """sum_j a_ij D_ij^T value_ij: d (b, q, k, K, M), attn (b, q, k, H), value
+        (b, q, k, K, C) edge frame -> (b, q, M, C) global frame.
+
+        The rotation back and the sum over the k neighbours are one matmul per destination,
+        (M, k K) @ (k K, C), instead of a tiny (M, K) @ (K, C) per edge and a weighted sum.
+        """
+        b, q, k, n_kept, m = d.shape
+        c = value.shape[-1]
+        a = attn.repeat_interleave(c // self.heads, dim=-1).unsqueeze(-2)  # (b, q, k, 1, C)
+        weighted = (value * a).view(b * q, k * n_kept, c)
+        return (d.reshape(b * q, k * n_kept, m).mT @ weighted).view(b, q, m, c)
 
     def _check_cond(self, cond: Tensor | None, b: int) -> None:
         if not self.cond_dim:
@@ -216,3 +244,38 @@ class GraphAttentionBlock(nn.Module):
         if not isinstance(cond, Tensor) or tuple(cond.shape) != (b, self.cond_dim):
             shape = tuple(cond.shape) if isinstance(cond, Tensor) else cond
             raise ValueError(f"cond must have shape (b={b}, {self.cond_dim}), got {shape}")
+
+
+def _edge_frame_gate(
+    gate: NormGate, blocks: list[Tensor], n_l: list[int], keep: Tensor
+) -> list[Tensor]:
+    """`gate` (a NormGate) on edge-frame features in SO2Convolution's m-major blocks.
+
+    In GraphAttentionBlock conv1's output y (rows |m| <= mmax) would go back to the global
+    frame as D^T P y (P puts the kept rows into the full (l, m) layout, zeros elsewhere), be
+    gated, and come into conv2's edge frame as P^T D (...). NormGate commutes with D (its
+    gates see only l = 0 and per-degree norms; it scales each degree block), so this equals
+    P^T gate(P y): the gate applied here, where degree l's norm is the norm of its rows
+    |m| <= mmax (the other rows of P y are zero) and degree l's gate scales them.
+
+    Zero-length edges have D_l = 0 for l >= 1, so only l = 0 goes through: `keep` (..., 1, 1)
+    (0 on such edges) clears their m = 0 rows of l >= 1; their rows m != 0 are exactly zero
+    already (their edge-frame inputs were, and fc_m has no bias).
+
+    blocks[0] (..., n_0, c), blocks[m] (..., 2 n_m, c) -> the same shapes.
+    """
+    lmax = gate.lmax
+    x0, rest0 = blocks[0].split([1, lmax], dim=-2)  # rows (l, 0): l = 0 and l = 1..lmax
+    rest0 = rest0 * keep
+    pairs = [blocks[m].unflatten(-2, (2, n)) for m, n in enumerate(n_l) if m]  # (.., 2, n_m, c)
+    sq = rest0.square()  # (..., lmax, c) squared norms of l = 1..lmax, m = 0 rows first
+    for m, pair in enumerate(pairs, start=1):  # rows (l, +-m) exist for l = m..lmax
+        s = pair.square().sum(-3)
+        sq = sq + (s if m == 1 else nn.functional.pad(s, (0, 0, m - 1, 0)))
+    norms = torch.sqrt(sq + gate.eps)
+    inv = torch.cat([x0, norms], dim=-2).flatten(-2)  # (..., (lmax+1) c): [x_0, |x_1|, ...]
+    g = torch.sigmoid(gate.gate(inv)).unflatten(-1, (lmax, gate.channels))  # (..., lmax, c)
+    outs = [torch.cat([nn.functional.silu(x0), rest0 * g], dim=-2)]
+    for m, pair in enumerate(pairs, start=1):
+        outs.append((pair * g[..., None, m - 1 :, :]).flatten(-3, -2))
+    return outs

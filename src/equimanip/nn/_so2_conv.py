@@ -15,12 +15,13 @@ l >= 1 are set to zero, so only l = 0 enters and leaves the edge frame (an invar
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
 
-from ..reps import ScalarLayout, SHLayout, wigner_D
+from ..reps import ScalarLayout, SHLayout, wigner_D, wigner_D_blocks
 from ._points import check_finite
 
 __all__ = ["EdgeFrame", "SO2Convolution", "edge_frame", "edge_rotation", "radial_mlp"]
@@ -145,6 +146,17 @@ class SO2Convolution(nn.Module):
         )  # (K,) rows of D(R) that map a global feature to the kept edge-frame coefficients
         self.n_l = [lmax + 1 - m for m in range(mmax + 1)]  # degrees per m
         self.n_kept = len(order)
+        # rows of each m block of the m-major layout: m = 0, then the (+m, -m) pair per m >= 1
+        self.block_rows = [self.n_l[0]] + [2 * n for n in self.n_l[1:]]
+        # the kept rows of D (K, M) gathered from the flat blocks [D_0, ..., D_lmax, 0]: each
+        # entry's index there (the last one, a zero, for every entry off the diagonal blocks)
+        size = (lmax + 1) ** 2
+        start = [sum((2 * j + 1) ** 2 for j in range(l)) for l in range(lmax + 2)]
+        index = torch.full((len(order), size), start[-1])
+        for r, (l, m) in enumerate(order):
+            n = 2 * l + 1
+            index[r, l * l : (l + 1) ** 2] = start[l] + (l + m) * n + torch.arange(n)
+        self.register_buffer("wigner_index", index.flatten(), persistent=False)  # (K M,)
 
         n0 = self.n_l[0]
         self.fc_m0 = nn.Linear(n0 * c_in, n0 * c_out + extra_m0_out)
@@ -193,32 +205,56 @@ class SO2Convolution(nn.Module):
             )
         return frame.wigner.index_select(-2, self.rows)
 
+    def _kept_rotation(self, edge_vec: Tensor) -> tuple[Tensor, Tensor]:
+        """`rotate_in(edge_frame(lmax, edge_vec))` and the frame's `degenerate`, without the dense
+        (..., E, M, M) Wigner-D: (..., E, K, M) gathered from the blocks, (..., E) bool."""
+        rotation = edge_rotation(edge_vec)
+        degenerate = edge_vec.norm(dim=-1) < _DEGENERATE_EPS
+        keep = (~degenerate).to(rotation.dtype).unsqueeze(-1)  # (..., E, 1): l >= 1 passes
+        blocks = wigner_D_blocks(self.lmax, rotation)
+        flat = [b.flatten(-2) if l == 0 else b.flatten(-2) * keep for l, b in enumerate(blocks)]
+        flat.append(rotation.new_zeros(*rotation.shape[:-2], 1))
+        d = torch.cat(flat, dim=-1).index_select(-1, self.wigner_index)
+        return d.unflatten(-1, (self.n_kept, (self.lmax + 1) ** 2)), degenerate
+
     def mix(self, x: Tensor, edge_feat: Tensor) -> tuple[Tensor, Tensor | None]:
         """Per-m mixing in the edge frame: (..., E, K, c_in) m-major -> (..., E, K, c_out)."""
-        lead, ci, co = x.shape[:-2], self.c_in, self.c_out
-        rad = self.radial(edge_feat)  # (..., E, c_in * sum(n_l))
-        n0 = self.n_l[0]
-        y0 = self.fc_m0(x[..., :n0, :].reshape(*lead, n0 * ci) * rad[..., : n0 * ci])
-        extra = y0[..., n0 * co :] if self.extra_m0_out else None
-        outs = [y0[..., : n0 * co].reshape(*lead, n0, co)]
-        s, r = n0, n0 * ci
+        blocks, extra = self._mix_blocks(x.split(self.block_rows, dim=-2), edge_feat)
+        return torch.cat(blocks, dim=-2), extra
+
+    def _mix_blocks(
+        self, blocks: Sequence[Tensor], edge_feat: Tensor
+    ) -> tuple[list[Tensor], Tensor | None]:
+        """`mix` on the m blocks of the m-major layout, kept apart (no concatenation, in
+        GraphAttentionBlock's edge pipeline): blocks[0] (..., E, n_0, c_in) holds m = 0,
+        blocks[m] (..., E, 2 n_m, c_in) the rows (+m, -m); returns the same blocks with c_out
+        channels and the extra m = 0 invariants (..., E, extra_m0_out) or None.
+        """
+        ci, co, n_l = self.c_in, self.c_out, self.n_l
+        # one radial scale per (m, l, channel), shared by +m and -m; split (not sliced), so
+        # its backward is one concatenation instead of a zero-filled copy per slice
+        rads = self.radial(edge_feat).split([n * ci for n in n_l], dim=-1)
+        lead = blocks[0].shape[:-2]
+        y0 = self.fc_m0(blocks[0].reshape(*lead, n_l[0] * ci) * rads[0])
+        extra = None
+        if self.extra_m0_out:
+            y0, extra = y0.split([n_l[0] * co, self.extra_m0_out], dim=-1)
+        outs = [y0.view(*lead, n_l[0], co)]
         for m, fc in enumerate(self.fc_m, start=1):
-            nl = self.n_l[m]
-            w = rad[..., r : r + nl * ci].unsqueeze(-2)  # same scaling for +m and -m
-            xm = (x[..., s : s + 2 * nl, :].reshape(*lead, 2, nl * ci) * w).flatten(-2)
-            w1, w2 = fc.weight[: nl * co], fc.weight[nl * co :]  # (nl co, nl ci) each
+            nl = n_l[m]
+            xm = blocks[m].reshape(*lead, 2, nl * ci) * rads[m].unsqueeze(-2)  # (..., 2, nl ci)
+            w1, w2 = fc.weight.chunk(2, dim=0)  # (nl co, nl ci) each
             block = torch.cat([torch.cat([w1, -w2], 1), torch.cat([w2, w1], 1)], 0)
-            outs.append((xm @ block.t()).reshape(*lead, 2 * nl, co))  # [W1x+ - W2x-, W2x+ + W1x-]
-            s, r = s + 2 * nl, r + nl * ci
-        return torch.cat(outs, dim=-2), extra
+            ym = xm.view(*lead, 2 * nl * ci) @ block.t()  # [W1x+ - W2x-, W2x+ + W1x-]
+            outs.append(ym.view(*lead, 2 * nl, co))
+        return outs, extra
 
     def forward(
         self, x: Tensor, edge_vec: Tensor, edge_feat: Tensor, frame: EdgeFrame | None = None
     ) -> Tensor | tuple[Tensor, Tensor]:
         self._check(x, edge_vec, edge_feat)
-        if frame is None:
-            frame = edge_frame(self.lmax, edge_vec)
-        d = self.rotate_in(frame)  # (..., E, K, M)
+        # (..., E, K, M) kept rows of each edge's D(R)
+        d = self._kept_rotation(edge_vec)[0] if frame is None else self.rotate_in(frame)
         y, extra = self.mix(d @ x, edge_feat)  # edge frame, m-major (..., E, K, c_out)
-        out = d.transpose(-1, -2) @ y  # back to the global frame: D^T
+        out = d.mT @ y  # back to the global frame: D^T
         return out if extra is None else (out, extra)
