@@ -92,22 +92,25 @@ repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 
 # E3Flow (wrist camera + points, rectified flow, Euler 10) and SDP (same network, no images;
 # trained as diffusion, sampled by DDIM 10) side by side, one core each, on stores with the wrist
-# camera; evaluated in canonical / se3 / sim3
-MINUTES_E3FLOW ?= 25
-E3FLOW_EPISODES ?= 50
+# camera; batch 16 (twice the steps of batch 32 in the same minutes: 1,987 steps scored 85% where
+# 997 at batch 32 scored 15%, docs/e3flow.md); evaluated in canonical / se3 / sim3
+MINUTES_E3FLOW ?= 30
+E3FLOW_EPISODES ?= 100
+E3FLOW_TASK ?= pick_place
+E3FLOW_RECIPE := --preset cpu --batch-size 16 --warmup 200 --lr 1e-3 --no-progress
 $(RUNS)/%_10_wrist.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.py src/equimanip/data/collect.py
 	rm -rf $@
 	$(EQ) collect --task $* --setting canonical --episodes 10 --no-table-points --n-points 256 \
 	  --wrist-rgb --out $@
 
-repro-e3flow: $(RUNS)/pick_place_10_wrist.zarr
-	OMP_NUM_THREADS=1 $(EQ) train --policy e3flow $(RECIPE) --lr 1e-3 --data $< \
-	  --out $(RUNS)/e3flow_pick_place --minutes $(MINUTES_E3FLOW) & \
-	OMP_NUM_THREADS=1 $(EQ) train --policy sdp $(RECIPE) --lr 1e-3 --data $< \
+repro-e3flow: $(RUNS)/$(E3FLOW_TASK)_10_wrist.zarr
+	OMP_NUM_THREADS=1 $(EQ) train --policy e3flow $(E3FLOW_RECIPE) --data $< \
+	  --out $(RUNS)/e3flow_$(E3FLOW_TASK) --minutes $(MINUTES_E3FLOW) & \
+	OMP_NUM_THREADS=1 $(EQ) train --policy sdp $(E3FLOW_RECIPE) --data $< \
 	  --set scheduler.kind='"ddim"' --set scheduler.num_inference_steps=10 \
-	  --out $(RUNS)/sdp_pick_place --minutes $(MINUTES_E3FLOW) & wait
+	  --out $(RUNS)/sdp_$(E3FLOW_TASK) --minutes $(MINUTES_E3FLOW) & wait
 	for p in e3flow sdp; do \
-	  $(EQ) eval --run $(RUNS)/$${p}_pick_place --settings canonical,se3,sim3 \
+	  $(EQ) eval --run $(RUNS)/$${p}_$(E3FLOW_TASK) --settings canonical,se3,sim3 \
 	    --episodes $(E3FLOW_EPISODES) --workers 2 --no-progress || exit 1; \
 	done
 
