@@ -119,14 +119,6 @@ def _frame(env: Any, obs: dict) -> np.ndarray | None:
         return None if rgb is None else np.asarray(rgb, dtype=np.uint8)
 
 
-def _write_gif(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:
-    from PIL import Image
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-
-
 def rollout(
     policy: nn.Module, env: Any, seed: int, *, max_steps: int | None = None, gif: Path | None = None
 ) -> dict[str, Any]:
@@ -153,7 +145,9 @@ def rollout(
     u = env.unwrapped
     success = bool(u.is_success()) if hasattr(u, "is_success") else bool(info.get("success"))
     if frames and gif is not None:
-        _write_gif(frames, gif)
+        from ..envs.render import save_gif  # temporary file, then rename
+
+        save_gif(frames, gif)
     return {"seed": seed, "success": success, "steps": steps, "seconds": time.perf_counter() - t0}
 
 
