@@ -57,14 +57,19 @@ def replace_dir(tmp: str | os.PathLike, dst: str | os.PathLike) -> None:
         os.rename(tmp, dst)
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Replace the file ``path`` by ``text`` in one rename: a reader sees the old or the new
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Replace the file ``path`` by ``data`` in one rename: a reader sees the old or the new
     content, never a part (the temporary file is removed if the write fails)."""
     path = Path(path)
-    tmp = path.with_name(f"{path.name}{_TMP}{uuid.uuid4().hex[:8]}")
+    tmp = temp_sibling(path)
     try:
-        tmp.write_text(text)
+        tmp.write_bytes(data)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """``write_bytes_atomic`` of ``text`` (UTF-8)."""
+    write_bytes_atomic(path, text.encode())

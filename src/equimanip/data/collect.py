@@ -317,8 +317,8 @@ def _attrs(args: Args, lists: dict[str, list]) -> dict:
     }
 
 
-def _check_state_width(store, state: np.ndarray, args: Args) -> None:
-    held = store.spec("state")[1] if "state" in store else None
+def _check_state_width(held: tuple[int, ...] | None, state: np.ndarray, args: Args) -> None:
+    """``held``: the per-step shape of the store's data/state (None: nothing written yet)."""
     if held is not None and tuple(held) != tuple(state.shape[1:]):
         raise ValueError(
             f"data/state of this {args.task} episode is {state.shape[1]} wide (7 per object) but "
@@ -392,6 +392,7 @@ def main(args: Args) -> int:
         )
     t0 = time.perf_counter()
     kept = steps = failed = 0
+    state_shape = old.spec("state")[1] if old is not None and "state" in old else None
     try:
         while kept < wanted and attempts < max_attempts:
             if (args.task, args.setting, seed) in done_seeds:
@@ -408,8 +409,9 @@ def main(args: Args) -> int:
                 arrays, info = res
                 if not args.state:
                     arrays.pop("state", None)
-                elif kept or old is not None:  # the width is 7 per object: tasks differ
-                    _check_state_width(ReplayStore.open(out), arrays["state"], args)
+                else:  # 7 per object: tasks (and some tasks' variations) differ
+                    _check_state_width(state_shape, arrays["state"], args)
+                    state_shape = tuple(arrays["state"].shape[1:])
                 for key, value in (
                     ("seeds", seed),
                     ("tasks", args.task),

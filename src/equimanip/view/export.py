@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from equimanip.data._atomic import temp_sibling, write_text_atomic
+from equimanip.data._atomic import write_bytes_atomic, write_text_atomic
 
 from .scene import EpisodeScene, check_step, demo_window, prediction_track, scene_bounds
 
@@ -58,16 +58,6 @@ def _check_path(path: str | os.PathLike, suffixes: Sequence[str]) -> Path:
     if path.is_dir():
         raise ValueError(f"export path={str(path)!r} is a directory")
     return path
-
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    tmp = temp_sibling(path)
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _prediction_line(scene: EpisodeScene, predictions: Predictions, step: int) -> np.ndarray:
@@ -116,7 +106,7 @@ def export_png(
     fig.suptitle(f"{title}\n{legend}", fontsize=10)
     buf = io.BytesIO()
     FigureCanvasAgg(fig).print_png(buf)
-    _write_bytes_atomic(path, buf.getvalue())
+    write_bytes_atomic(path, buf.getvalue())
     return path
 
 
