@@ -13,7 +13,6 @@ as SO(3) Fourier coefficients ``(..., K, c_out)`` (flat (2l+1)x(2l+1) blocks, se
 
 from __future__ import annotations
 
-import functools
 import math
 
 import torch
@@ -27,10 +26,11 @@ from ..reps import (
     so3_num_coeffs,
     wigner_D_flat,
 )
+from ..reps._cache import tensor_cache
 from ._linear import _check_pos_int, check_sh_features
 
 
-@functools.lru_cache(maxsize=4)
+@tensor_cache(maxsize=4)
 def _grid_wigner(lmax: int, level: int) -> Tensor:
     """``(r, K)`` float64 flat Wigner-D of the HEALPix SO(3) grid (computed once)."""
     rot, _ = healpix_so3_grid(level, torch.float64)

@@ -8,11 +8,12 @@ Angles (everywhere in this module): ZYZ Euler angles ``(alpha, beta, gamma)``,
 
 from __future__ import annotations
 
-import functools
 import math
 
 import numpy as np
 import torch
+
+from ._cache import tensor_cache
 
 LEVEL_MAX = 5
 
@@ -87,7 +88,7 @@ def _check_level(level: int) -> None:
         raise ValueError(f"level must be an int in [0, {LEVEL_MAX}], got {level=!r}")
 
 
-@functools.lru_cache(maxsize=4)
+@tensor_cache(maxsize=4)
 def _healpix_so3_f64(level: int) -> tuple[torch.Tensor, torch.Tensor]:
     nside = 2**level
     beta, alpha = healpix_s2_grid(nside)

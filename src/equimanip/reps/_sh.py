@@ -23,6 +23,7 @@ import math
 
 import torch
 
+from ._cache import tensor_cache
 from ._layout import LMAX_SUPPORTED, _check_lmax
 
 
@@ -72,7 +73,7 @@ def monomials(lmax: int) -> list[Mono]:
     ]
 
 
-@functools.cache
+@tensor_cache()
 def _coefficients(lmax: int) -> torch.Tensor:
     """``(P, M)`` float64: ``Y(x) = monomials(x) @ C`` (exact symbolic derivation)."""
     one: Poly = {(0, 0, 0): 1.0}
@@ -119,7 +120,8 @@ def _coefficients_on(lmax: int, dtype: torch.dtype, device: torch.device) -> tor
     key = (lmax, dtype, device)
     c = _COEFF_CACHE.get(key)
     if c is None:
-        c = _COEFF_CACHE[key] = _coefficients(lmax).to(device, dtype)
+        with torch.inference_mode(False):  # a normal tensor: it is cached (see tensor_cache)
+            c = _COEFF_CACHE[key] = _coefficients(lmax).to(device, dtype)
     return c
 
 

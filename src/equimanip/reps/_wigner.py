@@ -16,11 +16,11 @@ a non-orthogonal ``R`` it is still defined (but is then not a representation).
 
 from __future__ import annotations
 
-import functools
 import math
 
 import torch
 
+from ._cache import tensor_cache
 from ._layout import LMAX_SUPPORTED, _check_lmax
 from ._sh import _coefficients, _monomial_columns, spherical_harmonics
 
@@ -36,7 +36,7 @@ def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float64) -> torch.Tensor
     return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=-1).to(dtype)
 
 
-@functools.cache
+@tensor_cache()
 def _fit_plan(lmax: int) -> tuple[torch.Tensor, tuple[torch.Tensor | None, ...]]:
     """Fixed points ``(3, N)`` and per-degree kernels ``(P_l N, (2l+1)^2)`` (None for l < 2),
     float64 CPU."""
@@ -60,11 +60,12 @@ def _plan_on(lmax: int, dtype: torch.dtype, device: torch.device) -> tuple:
     key = (lmax, dtype, device)
     plan = _DEVICE_CACHE.get(key)
     if plan is None:
-        pts, kernels = _fit_plan(lmax)
-        plan = (
-            pts.to(device, dtype),
-            tuple(None if k is None else k.to(device, dtype) for k in kernels),
-        )
+        with torch.inference_mode(False):  # normal tensors: they are cached (see tensor_cache)
+            pts, kernels = _fit_plan(lmax)
+            plan = (
+                pts.to(device, dtype),
+                tuple(None if k is None else k.to(device, dtype) for k in kernels),
+            )
         _DEVICE_CACHE[key] = plan
     return plan
 
