@@ -58,9 +58,12 @@ def magenta_scene():
 def test_chromium_shows_the_viewers_cloud(tmp_path, magenta_scene):
     viewer = EpisodeViewer(magenta_scene, port=0, step=2, point_size=0.04)
     try:
-        img = _screenshot(viewer.url, tmp_path / "viewer.png", tmp_path, 15000)
-        if _magenta_pixels(img) == 0:  # a loaded machine: give the client more (virtual) time
-            img = _screenshot(viewer.url, tmp_path / "viewer2.png", tmp_path, 30000)
+        # the scene arrives over a websocket in real time while the page's virtual clock runs
+        # ahead: on a loaded machine give the client more tries (a new browser each)
+        for i, budget in enumerate((15000, 30000, 30000, 60000)):
+            img = _screenshot(viewer.url, tmp_path / f"viewer{i}.png", tmp_path, budget)
+            if _magenta_pixels(img) > 2000:
+                break
     finally:
         viewer.close()
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 50, "a blank page"
