@@ -38,6 +38,7 @@ SMALL = dict(episodes=2, workers=1, progress=False)
         (dict(max_steps=0), "max_steps=0 must be >= 1"),
         (dict(settings="canonical,bogus"), "settings='canonical,bogus': ['bogus'] not among"),
         (dict(gif_setting="up"), "gif_setting='up' must be one of"),
+        (dict(gif_seed=-1), "gif_seed=-1 must be >= 0"),
         (dict(task="nope"), "task='nope' must be one of"),
         (dict(preset="huge"), "preset='huge' must be one of"),
         (dict(minutes=7.0), "minutes=7.0: the demo trains a fixed number of steps"),
@@ -85,7 +86,7 @@ def test_train_command_is_the_recipe_in_steps(tmp_path, policy):
     parsed = tyro.cli(train_cli.Args, args=cmd[4:])
     assert parsed.policy == policy and parsed.steps == args.steps_of(policy)
     assert parsed.minutes is None and parsed.compile is False and parsed.resume is False
-    assert (parsed.preset, parsed.batch_size, parsed.warmup) == ("cpu", 32, 200)
+    assert (parsed.preset, parsed.batch_size, parsed.warmup) == ("cpu", 16, 200)
     assert parsed.lr == demo.RECIPES[policy].lr
     assert parsed.data == paths.demos and parsed.out == paths.run(policy)
     train_cli.build_policy_config(policy, parsed.preset, parsed.set)  # the overrides exist
@@ -200,6 +201,7 @@ class _Stand:
         self.trained: list[tuple[str, bool, int]] = []  # (policy, --resume, start step)
         self.evaluated: list[tuple[str, int]] = []
         self.gifs: list[str] = []
+        self.gif_seeds: list[int] = []
         self.collects = 0
         monkeypatch.setattr(demo, "_collect", self.collect)
         monkeypatch.setattr(demo, "run_jobs", self.run_jobs)
@@ -220,18 +222,19 @@ class _Stand:
     def evaluate(self, run, task, *, settings, episodes, workers, out_dir, max_steps, progress):
         name = Path(run).name
         self.evaluated.append((name, episodes))
-        k = 0 if name == "dp3" else episodes
-        res = {"partial": False, "seconds": 1.0}
-        res["settings"] = {
-            s: {"successes": episodes if s == "canonical" else k, "episodes": episodes}
-            for s in settings
-        }
+        res = {"partial": False, "seconds": 1.0, "settings": {}}
+        for s in settings:
+            # dp3 solves every canonical seed and no moved one; EquiBot every seed but the first
+            wins = [s == "canonical" if name == "dp3" else i > 0 for i in range(episodes)]
+            eps = [{"seed": 10_000 + i, "success": w} for i, w in enumerate(wins)]
+            res["settings"][s] = {"successes": sum(wins), "episodes": episodes, "results": eps}
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "results.json").write_text(json.dumps(res))
         return res
 
     def record_gif(self, run, task, setting, seed, out, *, max_steps, label):
         self.gifs.append(Path(run).name)
+        self.gif_seeds.append(seed)
         out.write_bytes(b"GIF89a")
         return True
 
@@ -247,8 +250,11 @@ def test_pipeline_skips_what_is_up_to_date_and_redoes_what_changed(tmp_path, mon
     assert stand.gifs == ["dp3", "equibot"]
     table = (out / "results.md").read_text()
     assert "| dp3 | 30 | 2/2 (100%) | 0/2 (0%) |" in table
-    assert "| equibot | 20 | 2/2 (100%) | 2/2 (100%) |" in table
+    assert "| equibot | 20 | 1/2 (50%) | 1/2 (50%) |" in table
     assert "[dp3](dp3_se3.gif)" in table and "| equibot |" in capsys.readouterr().out
+    # both GIFs show the se3 scene EquiBot solved (dp3 solved none there)
+    assert stand.gif_seeds == [10_001, 10_001]
+    assert "seed 10001, the first that 1 of the 2 policies solved" in table
 
     # the same demo again: every step is up to date
     stand.__init__(monkeypatch)
@@ -291,9 +297,43 @@ def test_the_plan_is_printed_before_anything_runs(tmp_path, monkeypatch, capsys)
     demo.main(demo.Args(out=tmp_path / "d", **SMALL))
     first = capsys.readouterr().err.splitlines()[0]
     assert first.startswith("[demo] plan: collect 10 demonstrations")
-    assert "dp3 to 3,000 steps (~10.2 min at ~4.9 steps/s)" in first
-    assert "equibot to 1,500 steps (~11.4 min at ~2.2 steps/s)" in first
-    assert "2 at a time (~11.4 min)" in first and "in all on an idle 2-core machine" in first
+    assert "dp3 to 3,000 steps (~11.1 min at ~4.5 steps/s)" in first
+    assert "equibot to 1,700 steps (~10.9 min at ~2.6 steps/s)" in first
+    assert "2 at a time (~11.1 min)" in first and "in all on an idle 2-core machine" in first
+
+
+def test_the_speeds_follow_the_batch():
+    # the speeds are at batch 16; batch 32 costs 2 ** 0.7 = 1.62x per step
+    assert demo.Args().steps_per_s("equibot") == pytest.approx(2.6)
+    assert demo.Args(batch_size=32).steps_per_s("equibot") == pytest.approx(2.6 / 2**0.7)
+
+
+def _episodes(wins):
+    return {"se3": {"results": [{"seed": 10 + i, "success": w} for i, w in enumerate(wins)]}}
+
+
+def test_gif_seed_is_the_first_the_most_policies_solved():
+    results = {
+        "dp3": {"settings": _episodes([False, True, False, True])},
+        "equibot": {"settings": _episodes([False, False, True, True])},
+        "e3flow": None,  # not evaluated: counts for nothing
+    }
+    assert demo.choose_gif_seed(results, "se3", 99) == (13, 2)
+    results["dp3"] = {"settings": _episodes([False, False, False, False])}
+    assert demo.choose_gif_seed(results, "se3", 99) == (12, 1)
+    # none solved, another setting, no per-episode results: the fallback
+    results["equibot"] = {"settings": _episodes([False] * 4)}
+    assert demo.choose_gif_seed(results, "se3", 99) == (99, 0)
+    assert demo.choose_gif_seed(results, "sim3", 99) == (99, 0)
+    assert demo.choose_gif_seed({"dp3": {"settings": {"se3": {}}}}, "se3", 7) == (7, 0)
+
+
+def test_gif_seed_argument(tmp_path, monkeypatch):
+    stand = _Stand(monkeypatch)
+    args = demo.Args(out=tmp_path / "d", dp3_steps=4, equibot_steps=4, gif_seed=12_345, **SMALL)
+    assert demo.main(args) == 0
+    assert stand.gif_seeds == [12_345, 12_345]
+    assert "seed 12345, chosen by --gif-seed" in (tmp_path / "d" / "results.md").read_text()
 
 
 def test_a_failed_evaluation_leaves_no_stamp_and_is_redone(tmp_path, monkeypatch):

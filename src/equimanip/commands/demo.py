@@ -9,8 +9,10 @@
    its output in ``<out>/logs/train_<policy>.log``);
 3. evaluate each in ``settings`` (default canonical and se3) on seeds disjoint from the
    demonstrations' (``<out>/eval/<policy>``: results.json, results.md, success_rate.png);
-4. record one ``gif_setting`` episode of each (``<out>/<policy>_se3.gif``: the evaluation's
-   first seed);
+4. record one ``gif_setting`` episode of each (``<out>/<policy>_se3.gif``), all from the same
+   seed: the first evaluation seed of that setting that the most policies solved (``--gif-seed``
+   picks one), so that the GIFs show one scene that the equivariant policy solves and the
+   baseline does not;
 5. print the side-by-side table (rows: policies, columns: settings) and write it to
    ``<out>/results.md``.
 
@@ -24,17 +26,17 @@ checkpoint reached its steps and whose policy was exported after it (fewer steps
 request and the same exported policy. ``--force`` removes the store and the selected policies'
 outputs first.
 
-Default steps (2026-12-17): speeds measured with one torch thread, batch 32, 256-point clouds,
-on this 2-core machine while two other trainings loaded it, as steps per CPU-second (dp3 3.08,
-EquiBot 1.37), then scaled to an idle machine by the ratio of those same numbers to the ones the
-repro runs logged beside one another, one core each (dp3 4.7-5.4, EquiBot 2.0-2.3 steps/s,
-docs/results.md): x1.6. So dp3 ~4.9 and EquiBot ~2.2 steps/s side by side: EquiBot's 1,500
-steps take ~11.4 min, dp3's 3,000 ~10.2 min; collecting takes ~0.3 min, evaluating 2 x 2 x 20
-episodes ~2.3 min (a 120-step episode took 6 CPU-s loaded), the two GIFs ~0.4 min: ~15 min.
-EquiBot at 1,500 steps scored 19/40 canonical in docs/equibot.md (the preset's 10-minute row);
-dp3 is the non-equivariant baseline that does nothing once the scene moves. E3Flow and SDP
-(``--policies e3flow,sdp``) use docs/e3flow.md's step times, and the Makefile's repro-e3flow
-recipe.
+Default steps and batch (2026-12-17): ``make demo`` with dp3 at 3,000 steps and EquiBot at 1,500,
+batch 32, alone on the idle 2-core machine, took 20.3 min (docs/results.md): the trainings ran
+side by side at 3.0 (dp3) and 1.6 (EquiBot) steps/s and took 16.5 min. At batch 16 a step costs
+0.66x (dp3) and 0.60x (EquiBot) of one at batch 32 (one thread each, measured in one run beside
+two other trainings), so dp3 ~4.5 and EquiBot ~2.6 steps/s: EquiBot's 1,700 steps take ~10.9
+min, dp3's 3,000 ~11.1 min; collecting takes ~0.3 min, evaluating 2 x 2 x 20 episodes ~2.4
+min (measured), the two GIFs ~0.4 min: ~14.5 min. Batch 16 because, at a fixed budget of
+minutes, twice the updates taught E3Flow more than twice the batch did (15% at 997 steps of
+batch 32, 72% at 1,987 of batch 16, docs/e3flow.md). dp3 is the non-equivariant baseline that
+does nothing once the scene moves. E3Flow and SDP (``--policies e3flow,sdp``) use the speeds the
+Makefile's repro-e3flow runs logged at batch 16 (1.10 / 1.28 steps/s side by side).
 """
 
 from __future__ import annotations
@@ -54,10 +56,10 @@ __all__ = ["RECIPES", "Args", "DemoError", "Recipe", "main", "side_by_side_table
 
 @dataclass(frozen=True)
 class Recipe:
-    """How the demo trains and times one policy: the Makefile's RECIPE (cpu preset, batch 32,
-    warm-up 200) plus the policy's own ``lr`` and ``flags``; ``steps_per_s``: its training speed
-    (one thread, beside another training, idle 2-core machine); ``episode_s``: seconds per
-    evaluation episode (one thread)."""
+    """How the demo trains and times one policy: the Makefile's RECIPE (cpu preset, warm-up 200)
+    at the demo's batch, plus the policy's own ``lr`` and ``flags``; ``steps_per_s``: its
+    training speed at batch ``BATCH_OF_SPEEDS`` (one thread, beside another training, idle 2-core
+    machine); ``episode_s``: seconds per evaluation episode (one thread)."""
 
     lr: float
     steps_per_s: float
@@ -67,17 +69,20 @@ class Recipe:
 
 # a policy is in the demo when it has a recipe here and a ``<name>_steps`` field in Args
 RECIPES: dict[str, Recipe] = {
-    "dp3": Recipe(lr=3e-4, steps_per_s=4.9, episode_s=3.0),
-    "equibot": Recipe(lr=1e-3, steps_per_s=2.2, episode_s=3.0),
-    "e3flow": Recipe(lr=1e-3, steps_per_s=1.0, episode_s=6.0),
+    "dp3": Recipe(lr=3e-4, steps_per_s=4.5, episode_s=3.0),
+    "equibot": Recipe(lr=1e-3, steps_per_s=2.6, episode_s=3.0),
+    "e3flow": Recipe(lr=1e-3, steps_per_s=1.1, episode_s=6.0),
     "sdp": Recipe(
         lr=1e-3,
-        steps_per_s=1.25,
+        steps_per_s=1.28,
         episode_s=4.0,
         flags=("--set", 'scheduler.kind="ddim"', "--set", "scheduler.num_inference_steps=10"),
     ),
 }
 WARMUP = 200
+BATCH_OF_SPEEDS = 16
+# a step at batch b costs ~(b / 16) ** 0.7 of one at 16 (batch 32: 1.5x dp3, 1.66x EquiBot)
+BATCH_COST_EXPONENT = 0.7
 CKPT_EVERY = 200
 LOG_EVERY = 20
 # seconds, idle machine: collect start-up and per demonstration, evaluation start-up (workers
@@ -98,10 +103,10 @@ class Args:
     n_points: int = 256  # point-cloud size (cropped above the table)
     policies: str = "dp3,equibot"  # trained side by side (of dp3, equibot, e3flow, sdp)
     dp3_steps: int = 3000  # dp3's training steps
-    equibot_steps: int = 1500  # EquiBot's training steps
-    e3flow_steps: int = 650  # E3Flow's training steps
-    sdp_steps: int = 800  # SDP's training steps
-    batch_size: int = 32  # training batch
+    equibot_steps: int = 1700  # EquiBot's training steps
+    e3flow_steps: int = 700  # E3Flow's training steps
+    sdp_steps: int = 850  # SDP's training steps
+    batch_size: int = 16  # training batch
     preset: str = "cpu"  # policy sizes (cpu; tiny for tests)
     jobs: int = 2  # trainings at a time (one core and one torch thread each)
     settings: str = "canonical,se3"  # comma-separated evaluation settings
@@ -110,6 +115,7 @@ class Args:
     max_steps: int | None = None  # cap on each evaluated / recorded episode (default: the task's)
     gifs: bool = True  # record one episode of each policy in gif_setting
     gif_setting: str = "se3"  # the GIFs' setting
+    gif_seed: int | None = None  # the GIFs' seed (default: the first the most policies solved)
     seed: int = 0  # training seed
     force: bool = False  # redo every step
     progress: bool = True  # progress bars (collect, evaluate)
@@ -128,6 +134,8 @@ class Args:
         for name in RECIPES:
             if getattr(self, f"{name}_steps") < 1:
                 raise ValueError(f"{name}_steps={getattr(self, f'{name}_steps')} must be >= 1")
+        if self.gif_seed is not None and self.gif_seed < 0:
+            raise ValueError(f"gif_seed={self.gif_seed} must be >= 0 (or unset: chosen)")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps={self.max_steps} must be >= 1 (or unset: the task's)")
         self.policy_names = _parse_list("policies", self.policies, tuple(RECIPES))
@@ -146,6 +154,11 @@ class Args:
 
     def steps_of(self, policy: str) -> int:
         return int(getattr(self, f"{policy}_steps"))
+
+    def steps_per_s(self, policy: str) -> float:
+        """The expected training speed of ``policy`` at this batch."""
+        ratio = self.batch_size / BATCH_OF_SPEEDS
+        return RECIPES[policy].steps_per_s / ratio**BATCH_COST_EXPONENT
 
 
 _INT_MIN = (
@@ -283,13 +296,44 @@ def _eval_request(args: Args, paths: _Paths, policy: str) -> dict[str, Any]:
     }
 
 
-def _gif_request(args: Args, paths: _Paths, policy: str) -> dict[str, Any]:
+def choose_gif_seed(
+    results: dict[str, dict[str, Any] | None], setting: str, fallback: int
+) -> tuple[int, int]:
+    """``(seed, policies that solved it)``: the first seed of ``setting`` that the most of the
+    policies' evaluations (``evaluate()`` results by policy, None where missing) solved;
+    ``(fallback, 0)`` where none was solved or none has per-episode results."""
+    solved: dict[int, int] = {}
+    for res in results.values():
+        for ep in ((res or {}).get("settings", {}).get(setting) or {}).get("results", []):
+            solved[int(ep["seed"])] = solved.get(int(ep["seed"]), 0) + bool(ep["success"])
+    if not solved or max(solved.values()) == 0:
+        return fallback, 0
+    best = max(solved.values())
+    return min(seed for seed, k in solved.items() if k == best), best
+
+
+def _eval_results(args: Args, paths: _Paths) -> dict[str, dict[str, Any] | None]:
+    out: dict[str, dict[str, Any] | None] = {}
+    for p in args.policy_names:
+        f = paths.eval(p) / "results.json"
+        out[p] = json.loads(f.read_text()) if f.is_file() else None
+    return out
+
+
+def gif_seed_of(args: Args, paths: _Paths) -> int:
+    """``--gif-seed``, else the first ``gif_setting`` seed that the most policies solved."""
     from equimanip.eval import EVAL_SEED_OFFSET
 
+    if args.gif_seed is not None:
+        return args.gif_seed
+    return choose_gif_seed(_eval_results(args, paths), args.gif_setting, EVAL_SEED_OFFSET)[0]
+
+
+def _gif_request(args: Args, paths: _Paths, policy: str) -> dict[str, Any]:
     return {
         "task": args.task,
         "setting": args.gif_setting,
-        "seed": EVAL_SEED_OFFSET,
+        "seed": gif_seed_of(args, paths),
         "max_steps": args.max_steps,
         "policy": policy_identity(paths.run(policy)),
     }
@@ -398,7 +442,7 @@ def _train_jobs(args: Args, paths: _Paths) -> list[TrainJob]:
                 log=paths.log(p),
                 steps=steps,
                 start_step=start,
-                steps_per_s=RECIPES[p].steps_per_s,
+                steps_per_s=round(args.steps_per_s(p), 2),
                 env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},  # one core each
             )
         )
@@ -503,21 +547,20 @@ def record_gif(
 
 
 def _gif(args: Args, paths: _Paths, policy: str) -> None:
-    from equimanip.eval import EVAL_SEED_OFFSET
-
     out = paths.gif(policy, args.gif_setting)
+    seed = gif_seed_of(args, paths)
     ok = record_gif(
         paths.run(policy),
         args.task,
         args.gif_setting,
-        EVAL_SEED_OFFSET,
+        seed,
         out,
         max_steps=args.max_steps,
         label=f"{policy} ({trained_steps(paths.run(policy)):,} steps)",
     )
     write_stamp(paths.stamp("gif", policy), _gif_request(args, paths, policy))
     _say(
-        f"4/4 GIF {policy}: {args.gif_setting} seed {EVAL_SEED_OFFSET}, "
+        f"4/4 GIF {policy}: {args.gif_setting} seed {seed}, "
         f"{'success' if ok else 'no success'} -> {out}"
     )
 
@@ -550,11 +593,8 @@ def side_by_side_table(
 def _report(args: Args, paths: _Paths, seconds: float) -> str:
     from equimanip.eval import EVAL_SEED_OFFSET
 
-    rows = []
-    for p in args.policy_names:
-        results = paths.eval(p) / "results.json"
-        res = json.loads(results.read_text()) if results.is_file() else None
-        rows.append((p, trained_steps(paths.run(p)), res))
+    results = _eval_results(args, paths)
+    rows = [(p, trained_steps(paths.run(p)), results[p]) for p in args.policy_names]
     text = [
         f"# equimanip demo: `{args.task}`",
         "",
@@ -567,8 +607,16 @@ def _report(args: Args, paths: _Paths, seconds: float) -> str:
     ]
     gifs = [p for p in args.policy_names if paths.gif(p, args.gif_setting).is_file()]
     if args.gifs and gifs:
+        seed = gif_seed_of(args, paths)
+        solved = choose_gif_seed(results, args.gif_setting, seed)[1]
+        if args.gif_seed is not None:
+            how = "chosen by --gif-seed"
+        elif solved:
+            how = f"the first that {solved} of the {len(args.policy_names)} policies solved"
+        else:
+            how = "the first: no policy solved one"
         text.append(
-            f"One `{args.gif_setting}` episode (seed {EVAL_SEED_OFFSET}) of each: "
+            f"One `{args.gif_setting}` episode of each, the same scene (seed {seed}, {how}): "
             + ", ".join(f"[{p}]({paths.gif(p, args.gif_setting).name})" for p in gifs)
             + "\n"
         )
