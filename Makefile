@@ -22,7 +22,7 @@ RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
 DP3_FLAGS := --lr 3e-4
 EQUIBOT_FLAGS := --lr 1e-3 --compile
 
-.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow repro-equact
+.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -57,7 +57,7 @@ bench: $(STAMP)
 	$(EQ) bench ops --threads 1
 	$(EQ) bench env
 
-repro: repro-envs repro-baselines repro-equibot repro-e3flow repro-equact
+repro: repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact
 
 # symmetry of every task (10 random g per setting) and expert success over 100 seeds
 repro-envs: $(STAMP)
@@ -113,6 +113,18 @@ repro-e3flow: $(RUNS)/$(E3FLOW_TASK)_10_wrist.zarr
 	  $(EQ) eval --run $(RUNS)/$${p}_$(E3FLOW_TASK) --settings canonical,se3,sim3 \
 	    --episodes $(E3FLOW_EPISODES) --workers 2 --no-progress || exit 1; \
 	done
+
+# Diffusion Policy (dp) as its paper runs it on a robot: the wrist camera (a ResNet-18 with
+# GroupNorm, trained from scratch) and the gripper state, no point cloud; trained as DDPM,
+# sampled by DDIM 10 (as SDP above); the same store, batch and minutes as E3Flow
+DP_TASK ?= pick_place
+repro-dp: $(RUNS)/$(DP_TASK)_10_wrist.zarr
+	OMP_NUM_THREADS=1 $(EQ) train --policy dp --preset cpu --batch-size 16 --warmup 200 --lr 3e-4 \
+	  --no-progress --data $< --set 'obs_keys=["agent_pos","wrist_rgb"]' \
+	  --set scheduler.kind='"ddim"' --set scheduler.num_inference_steps=10 \
+	  --out $(RUNS)/dp_$(DP_TASK) --minutes $(MINUTES_E3FLOW)
+	$(EQ) eval --run $(RUNS)/dp_$(DP_TASK) --settings canonical,se3,sim3 \
+	  --episodes $(E3FLOW_EPISODES) --workers 2 --no-progress
 
 # EquAct: one model for all six tasks (10 canonical demonstrations each, point colours: the tasks
 # name their targets by colour; no data/state, whose width differs between tasks), MiniLM
