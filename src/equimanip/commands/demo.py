@@ -322,20 +322,24 @@ def _eval_results(args: Args, paths: _Paths) -> dict[str, dict[str, Any] | None]
     return out
 
 
-def gif_seed_of(args: Args, paths: _Paths) -> int:
-    """``--gif-seed``, else the first ``gif_setting`` seed that the most policies solved."""
+def gif_choice(args: Args, results: dict[str, dict[str, Any] | None]) -> tuple[int, str]:
+    """``(seed, why)`` of the GIFs: ``--gif-seed``, else the first ``gif_setting`` seed that the
+    most policies solved in ``results`` (``_eval_results``), else the evaluation's first."""
     from equimanip.eval import EVAL_SEED_OFFSET
 
     if args.gif_seed is not None:
-        return args.gif_seed
-    return choose_gif_seed(_eval_results(args, paths), args.gif_setting, EVAL_SEED_OFFSET)[0]
+        return args.gif_seed, "chosen by --gif-seed"
+    seed, solved = choose_gif_seed(results, args.gif_setting, EVAL_SEED_OFFSET)
+    if not solved:
+        return seed, "the first: no policy solved one"
+    return seed, f"the first that {solved} of the {len(args.policy_names)} policies solved"
 
 
-def _gif_request(args: Args, paths: _Paths, policy: str) -> dict[str, Any]:
+def _gif_request(args: Args, paths: _Paths, policy: str, seed: int) -> dict[str, Any]:
     return {
         "task": args.task,
         "setting": args.gif_setting,
-        "seed": gif_seed_of(args, paths),
+        "seed": seed,
         "max_steps": args.max_steps,
         "policy": policy_identity(paths.run(policy)),
     }
@@ -347,8 +351,8 @@ def eval_done(args: Args, paths: _Paths, policy: str) -> bool:
     return results.is_file() and stamp_matches(paths.stamp("eval", policy), request)
 
 
-def gif_done(args: Args, paths: _Paths, policy: str) -> bool:
-    request = _gif_request(args, paths, policy)
+def gif_done(args: Args, paths: _Paths, policy: str, seed: int) -> bool:
+    request = _gif_request(args, paths, policy, seed)
     gif = paths.gif(policy, args.gif_setting)
     return gif.is_file() and stamp_matches(paths.stamp("gif", policy), request)
 
@@ -465,7 +469,8 @@ def _plan(args: Args, paths: _Paths, jobs: list[TrainJob]) -> tuple[str, float]:
     the estimated seconds of the work after the training (evaluations, GIFs)."""
     retrain = {j.name for j in jobs}
     evals = [p for p in args.policy_names if p in retrain or not eval_done(args, paths, p)]
-    gifs = [p for p in args.policy_names if p in retrain or not gif_done(args, paths, p)]
+    seed = gif_choice(args, _eval_results(args, paths))[0]  # as the results on disk choose it
+    gifs = [p for p in args.policy_names if p in retrain or not gif_done(args, paths, p, seed)]
     gifs = gifs if args.gifs else []
     eval_s = sum(_eval_seconds(args, p) for p in evals)
     gif_s = sum(_gif_seconds(p) for p in gifs)
@@ -548,9 +553,8 @@ def record_gif(
     return ok
 
 
-def _gif(args: Args, paths: _Paths, policy: str) -> None:
+def _gif(args: Args, paths: _Paths, policy: str, seed: int) -> None:
     out = paths.gif(policy, args.gif_setting)
-    seed = gif_seed_of(args, paths)
     ok = record_gif(
         paths.run(policy),
         args.task,
@@ -560,7 +564,7 @@ def _gif(args: Args, paths: _Paths, policy: str) -> None:
         max_steps=args.max_steps,
         label=f"{policy} ({trained_steps(paths.run(policy)):,} steps)",
     )
-    write_stamp(paths.stamp("gif", policy), _gif_request(args, paths, policy))
+    write_stamp(paths.stamp("gif", policy), _gif_request(args, paths, policy, seed))
     _say(
         f"4/4 GIF {policy}: {args.gif_setting} seed {seed}, "
         f"{'success' if ok else 'no success'} -> {out}"
@@ -592,10 +596,11 @@ def side_by_side_table(
     return "\n".join(lines) + "\n"
 
 
-def _report(args: Args, paths: _Paths, seconds: float) -> str:
+def _report(
+    args: Args, paths: _Paths, results: dict[str, dict[str, Any] | None], seconds: float
+) -> str:
     from equimanip.eval import EVAL_SEED_OFFSET
 
-    results = _eval_results(args, paths)
     rows = [(p, trained_steps(paths.run(p)), results[p]) for p in args.policy_names]
     text = [
         f"# equimanip demo: `{args.task}`",
@@ -609,14 +614,7 @@ def _report(args: Args, paths: _Paths, seconds: float) -> str:
     ]
     gifs = [p for p in args.policy_names if paths.gif(p, args.gif_setting).is_file()]
     if args.gifs and gifs:
-        seed = gif_seed_of(args, paths)
-        solved = choose_gif_seed(results, args.gif_setting, seed)[1]
-        if args.gif_seed is not None:
-            how = "chosen by --gif-seed"
-        elif solved:
-            how = f"the first that {solved} of the {len(args.policy_names)} policies solved"
-        else:
-            how = "the first: no policy solved one"
+        seed, how = gif_choice(args, results)
         text.append(
             f"One `{args.gif_setting}` episode of each, the same scene (seed {seed}, {how}): "
             + ", ".join(f"[{p}]({paths.gif(p, args.gif_setting).name})" for p in gifs)
@@ -663,14 +661,16 @@ def main(args: Args) -> int:
         else:
             _evaluate(args, paths, p)
 
+    results = _eval_results(args, paths)  # read once: the GIFs' seed and the table
     if args.gifs:
+        seed = gif_choice(args, results)[0]
         for p in args.policy_names:
-            if gif_done(args, paths, p):
+            if gif_done(args, paths, p, seed):
                 _say(f"4/4 GIF {p}: {paths.gif(p, args.gif_setting)} is up to date, skipped")
             else:
-                _gif(args, paths, p)
+                _gif(args, paths, p, seed)
 
-    report = _report(args, paths, time.perf_counter() - t0)
+    report = _report(args, paths, results, time.perf_counter() - t0)
     write_text_atomic(paths.table, report)
     print(report)
     _say(f"done in {_min(time.perf_counter() - t0)}; table: {paths.table}")
