@@ -32,9 +32,9 @@ side by side at 3.0 (dp3) and 1.6 (EquiBot) steps/s and took 16.5 min. At batch 
 0.66x (dp3) and 0.60x (EquiBot) of one at batch 32 (one thread each, measured in one run beside
 two other trainings), so dp3 ~4.5 and EquiBot ~2.6 steps/s: EquiBot's 1,700 steps take ~10.9
 min, dp3's 3,000 ~11.1 min; collecting takes ~0.3 min, evaluating 2 x 2 x 20 episodes ~2.4
-min (measured), the two GIFs ~0.4 min: ~14.5 min (measured once, with an evaluation beside it
-for its first 10 minutes: 19.0 min; alone, the trainings ran at dp3 4.5-4.9 and EquiBot 2.3-2.75
-steps/s; docs/results.md). Batch 16 because, at a fixed budget of
+min (measured), the two GIFs ~0.4 min: ~14.5 min (measured alone on the idle machine: 14.1 min,
+14.8 with ``equimanip check`` before it; with an evaluation beside it for its first 10 minutes:
+17.8; docs/results.md). Batch 16 because, at a fixed budget of
 minutes, twice the updates taught E3Flow more than twice the batch did (15% at 997 steps of
 batch 32, 72% at 1,987 of batch 16, docs/e3flow.md). dp3 is the non-equivariant baseline that
 does nothing once the scene moves. E3Flow and SDP (``--policies e3flow,sdp``) use the speeds the
