@@ -327,6 +327,41 @@ def test_loss_backward_and_single_batch_overfit():
     assert last < 0.2 * first, (first, last)
 
 
+@pytest.mark.parametrize("name", ["e3flow", "sdp"])
+def test_noise_draws_share_one_condition_and_repeat_each_target(name, monkeypatch):
+    """noise_draws = K: one encoder / image pass, the U-Net on K copies of every chunk, each
+    copy with its own noise and time; the loss is the mean over all of them."""
+    k = 3
+    pol = _fitted(name, noise_draws=k).float().train()
+    batch = {kk: v.float() if v.is_floating_point() else v for kk, v in _batch(seed=5).items()}
+    calls = {"condition": 0}
+    condition = pol.condition
+
+    def counted(*args, **kwargs):
+        calls["condition"] += 1
+        return condition(*args, **kwargs)
+
+    monkeypatch.setattr(pol, "condition", counted)
+    seen = {}
+    network = pol.network
+
+    def spy(x, t, cond_sh):
+        seen.update(x=x.detach(), t=t.detach(), cond=cond_sh.detach())
+        return network(x, t, cond_sh)
+
+    monkeypatch.setattr(pol, "network", spy)
+    loss, _ = pol.compute_loss(batch)
+    loss.backward()
+    assert calls["condition"] == 1
+    assert seen["x"].shape == (k * B, H, 10) and seen["t"].shape == (k * B,)
+    for j in range(1, k):  # the same observation's condition, fresh noise and time per copy
+        torch.testing.assert_close(seen["cond"][j * B : (j + 1) * B], seen["cond"][:B])
+        assert not torch.equal(seen["x"][j * B : (j + 1) * B], seen["x"][:B])
+        assert not torch.equal(seen["t"][j * B : (j + 1) * B], seen["t"][:B])
+    with pytest.raises(ValueError, match="noise_draws=0"):
+        FAMILIES[name].tiny(noise_draws=0)
+
+
 def test_save_load_round_trip(tmp_path):
     for name in FAMILIES:
         pol = _fitted(name).float()

@@ -71,6 +71,11 @@ class SphericalPolicyConfig(PolicyConfig):
         time_embed_dim: width of the invariant flow-time / diffusion-step embedding.
         position_margin: the normaliser's isotropic scale of the canonical positions is the
             largest one seen at fit times this margin (>= 1).
+        noise_draws: (noise, time) pairs drawn per observation in training: the condition
+            (point encoder, image) is computed once and the U-Net runs on ``noise_draws``
+            copies of the batch, so a step sees that many denoising targets per observation
+            for the cost of a wider U-Net batch (on a CPU the small layers cost per call more
+            than per sample: 2 draws cost ~1.2x a step of 1 at the `cpu` sizes, batch 16).
     """
 
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
@@ -88,6 +93,7 @@ class SphericalPolicyConfig(PolicyConfig):
     kernel_size: int = 5
     time_embed_dim: int = 128
     position_margin: float = 1.0
+    noise_draws: int = 1
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -95,7 +101,7 @@ class SphericalPolicyConfig(PolicyConfig):
         self.encoder_samples = tuple(self.encoder_samples)
         self.encoder_channels = tuple(self.encoder_channels)
         self.unet_widths = tuple(self.unet_widths)
-        for f in ("lmax", "cond_channels", "knn_k", "heads", "n_rbf", "kernel_size"):
+        for f in ("lmax", "cond_channels", "knn_k", "heads", "n_rbf", "kernel_size", "noise_draws"):
             _pos_int(who, f, getattr(self, f))
         _pos_ints(who, "encoder_samples", self.encoder_samples)
         _pos_ints(who, "encoder_channels", self.encoder_channels, 2)

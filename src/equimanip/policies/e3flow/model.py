@@ -387,6 +387,16 @@ class SphericalPolicy(Policy):
         vec, sca = canonicalize(a, ACTION_COMPONENTS, cnd["centre"], cnd["scale"])
         return self.normalizer.normalize(ACTION_KEY, _flat(vec, sca).to(self.param_dtype))
 
+    def _loss_inputs(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """A training batch -> the normalized canonical chunks (b·K, h, 10) and their SH
+        condition (b·K, M, c), K = ``noise_draws`` copies of each (the condition computed once)."""
+        cnd = self.condition(batch)
+        a = self._canonical_action(self.raw_action(batch), cnd)
+        k = self.config.noise_draws
+        if k == 1:
+            return a, cnd["cond_sh"]
+        return a.repeat(k, 1, 1), cnd["cond_sh"].repeat(k, 1, 1)
+
     def _sample(
         self,
         obs: Mapping[str, Tensor],
@@ -436,10 +446,9 @@ class E3FlowPolicy(SphericalPolicy):
         self.flow = FlowSampler(config.flow)
 
     def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        a = self.raw_action(batch)
-        cnd = self.condition(batch)
-        x_tau, target, tau = self.flow.noise(self._canonical_action(a, cnd))
-        loss = F.mse_loss(self.network(x_tau, tau, cnd["cond_sh"]), target)
+        a, cond_sh = self._loss_inputs(batch)
+        x_tau, target, tau = self.flow.noise(a)
+        loss = F.mse_loss(self.network(x_tau, tau, cond_sh), target)
         return loss, {"loss": loss.detach()}
 
     @torch.no_grad()
@@ -459,10 +468,9 @@ class SDPPolicy(SphericalPolicy):
         self.sampler = DiffusionSampler(config.scheduler)
 
     def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        a = self.raw_action(batch)
-        cnd = self.condition(batch)
-        noisy, target, t = self.sampler.noise(self._canonical_action(a, cnd))
-        loss = F.mse_loss(self.network(noisy, t, cnd["cond_sh"]), target)
+        a, cond_sh = self._loss_inputs(batch)
+        noisy, target, t = self.sampler.noise(a)
+        loss = F.mse_loss(self.network(noisy, t, cond_sh), target)
         return loss, {"loss": loss.detach()}
 
     @torch.no_grad()
