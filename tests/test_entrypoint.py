@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from equimanip.cli import main
 
 
@@ -30,3 +32,27 @@ def test_module_entry_point_runs():
         [sys.executable, "-m", "equimanip", "--help"], capture_output=True, text=True, check=True
     )
     assert "usage: equimanip" in out.stdout
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["demo"],
+        ["serve"],
+        ["view"],
+        ["import", "lerobot"],
+        ["import", "robomimic"],
+        ["import", "zarr"],
+        ["export"],
+        ["bench", "env"],
+        ["bench", "ops"],
+        ["bench", "policies"],
+    ],
+)
+def test_help_shows_an_example(argv, capsys):
+    """Every command's --help ends its description with a runnable example of itself."""
+    with pytest.raises(SystemExit) as exit_info:
+        main([*argv, "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert f"Example: equimanip {' '.join(argv)}" in out, out[:600]

@@ -27,7 +27,10 @@ FLOOR_STEPS_PER_S = 200.0
 
 @dataclass(kw_only=True)
 class Args:
-    """Control steps per second of the benchmark tasks (full observations, one core)."""
+    """Control steps per second of the benchmark tasks (full observations, one core).
+
+    Example: equimanip bench env --tasks pick_place open_drawer
+    """
 
     tasks: tuple[str, ...] = ()  # task names (empty: every task in TASKS)
     steps: int = 300  # timed control steps per task and repeat

@@ -31,7 +31,10 @@ __all__ = ["Args", "format_table", "main", "run"]
 
 @dataclass(kw_only=True)
 class Args:
-    """Options of `equimanip bench ops`."""
+    """Time the SO(2) convolution against e3nn's tensor products, and SH, Wigner-D, kNN, FPS.
+
+    Example: equimanip bench ops --threads 1
+    """
 
     quick: bool = False
     """small sizes (a smoke run of a few seconds)"""

@@ -34,7 +34,18 @@ ROWS: list[tuple[str, str, str, dict]] = [
     ("e3flow paper (Euler 10)", "e3flow", "paper", {}),
     ("sdp paper (DDPM 100)", "sdp", "paper", {}),
     ("equact cpu (one keyframe)", "equact", "cpu", {}),
+    ("equact paper (one keyframe)", "equact", "paper", {}),
 ]
+
+
+def _store(n_points: int) -> ReplayStore:
+    """A synthetic store with every key a family may observe: clouds of ``n_points`` with their
+    colours as ``point_rgb``, and the wrist camera."""
+    eps, meta = make_synthetic_episodes(2, 24, n_points, rgb=True, wrist_rgb=(84, 84), seed=0)
+    for ep in eps:
+        ep["point_rgb"] = ep["point_cloud"][..., 3:].copy()
+        ep["point_cloud"] = ep["point_cloud"][..., :3].copy()
+    return ReplayStore.from_episodes(eps, meta=meta)
 
 
 def build(name: str, preset: str, scheduler: dict):
@@ -54,10 +65,14 @@ def build(name: str, preset: str, scheduler: dict):
 
 @dataclass(kw_only=True)
 class Args:
-    """Time predict_action per chunk for each policy preset (one run, same machine)."""
+    """Time predict_action per chunk for each policy preset (one run, same machine).
+
+    Example: equimanip bench policies --only e3flow --threads 1
+    """
 
     repeats: int = 5
     n_points: int = 1024
+    """points per cloud (at least what a policy samples: EquAct paper 2048)"""
     threads: int = 1
     only: str | None = None
     """run only rows whose label contains this string"""
@@ -71,18 +86,18 @@ class Args:
 
 def main(args: Args) -> int:
     torch.set_num_threads(args.threads)
-    # every key a family may observe: the cloud's colours as `point_rgb`, the wrist camera
-    eps, meta = make_synthetic_episodes(2, 24, args.n_points, rgb=True, wrist_rgb=(84, 84), seed=0)
-    for ep in eps:
-        ep["point_rgb"] = ep["point_cloud"][..., 3:].copy()
-        ep["point_cloud"] = ep["point_cloud"][..., :3].copy()
-    store = ReplayStore.from_episodes(eps, meta=meta)
+    stores: dict[int, ReplayStore] = {}
     rows = []
     for label, name, preset, sched in ROWS:
         if args.only and args.only not in label:
             continue
         torch.manual_seed(0)
         policy = build(name, preset, sched)
+        # a policy that samples a fixed number of points (EquAct's paper size: 2048) gets them
+        n = max(args.n_points, getattr(policy.config, "n_points", 0))
+        if n not in stores:
+            stores[n] = _store(n)
+        store = stores[n]
         policy.fit_normalizer(store)
         batch = policy.make_dataset(store).get_batch([0])
         obs = {k: v for k, v in batch.items() if k.startswith("obs/")}
@@ -98,6 +113,7 @@ def main(args: Args) -> int:
         rows.append(
             {
                 "policy": label,
+                "points": n,
                 "params_M": params / 1e6,
                 "ms_per_chunk": 1e3 * statistics.median(times),
             }
@@ -106,9 +122,12 @@ def main(args: Args) -> int:
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
-    print(f"threads={args.threads}, points={args.n_points}, median of {args.repeats}, b=1")
-    print(f"{'policy':<26} {'params (M)':>10} {'ms / chunk':>11} {'vs dp3 cpu':>10}")
+    print(f"threads={args.threads}, median of {args.repeats}, b=1")
+    print(f"{'policy':<28} {'points':>6} {'params (M)':>10} {'ms / chunk':>11} {'vs dp3 cpu':>10}")
     for r in rows:
         ratio = f"{r['ms_per_chunk'] / base:.2f}x" if base else "-"
-        print(f"{r['policy']:<26} {r['params_M']:>10.2f} {r['ms_per_chunk']:>11.1f} {ratio:>10}")
+        print(
+            f"{r['policy']:<28} {r['points']:>6} {r['params_M']:>10.2f} "
+            f"{r['ms_per_chunk']:>11.1f} {ratio:>10}"
+        )
     return 0

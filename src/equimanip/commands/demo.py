@@ -97,7 +97,12 @@ GIF_RENDER_S = 6.0
 @dataclass(kw_only=True)
 class Args:
     """Collect -> train the policies side by side for fixed steps -> evaluate -> GIFs -> table
-    (each step skipped when its output is up to date)."""
+    (each step skipped when its output is up to date).
+
+    Example: equimanip demo  (dp3 and EquiBot on pick_place, ~15 min on 2 cores, runs/demo)
+
+    Example: equimanip demo --policies dp3,equibot,e3flow --task open_drawer --out runs/demo_od
+    """
 
     out: Path = Path("runs/demo")  # demo directory
     task: str = "pick_place"  # built-in task
