@@ -19,7 +19,8 @@ _CHILD = """
 import json, os, sys, time
 run, n, rc, sleep = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
 os.makedirs(run, exist_ok=True)
-open(os.path.join(run, "pid"), "w").write(str(os.getpid()))
+open(os.path.join(run, "pid.tmp"), "w").write(str(os.getpid()))
+os.replace(os.path.join(run, "pid.tmp"), os.path.join(run, "pid"))  # a reader sees it whole
 open(os.path.join(run, "started"), "w").write(repr(time.monotonic()))
 records = [{"step": 20 * k, "loss": 1.0, "steps_per_s": 4.0} for k in range(1, n + 1)]
 with open(os.path.join(run, "log.tmp"), "w") as log:  # all at once: a reader sees 0 or all

@@ -390,8 +390,9 @@ class SphericalPolicy(Policy):
     def _loss_inputs(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """A training batch -> the normalized canonical chunks (b·K, h, 10) and their SH
         condition (b·K, M, c), K = ``noise_draws`` copies of each (the condition computed once)."""
+        raw = self.raw_action(batch)  # checked before any network runs
         cnd = self.condition(batch)
-        a = self._canonical_action(self.raw_action(batch), cnd)
+        a = self._canonical_action(raw, cnd)
         k = self.config.noise_draws
         if k == 1:
             return a, cnd["cond_sh"]
