@@ -50,7 +50,7 @@ def test_module_entry_point_runs():
     ],
 )
 def test_help_shows_an_example(argv, capsys):
-    """Every command's --help ends its description with a runnable example of itself."""
+    """Every command's --help shows a runnable example of itself."""
     with pytest.raises(SystemExit) as exit_info:
         main([*argv, "--help"])
     assert exit_info.value.code == 0

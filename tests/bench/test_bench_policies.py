@@ -1,4 +1,7 @@
+import json
+
 from equimanip.bench.policies import Args, main
+from equimanip.policies import config_class
 
 
 def test_latency_table_prints_each_selected_row(capsys):
@@ -11,10 +14,6 @@ def test_latency_table_prints_each_selected_row(capsys):
 def test_a_policy_gets_the_points_it_samples(capsys):
     """--n-points below what a preset samples (EquAct cpu: its n_points) is raised for that row
     instead of failing it; the row says how many it ran on."""
-    import json
-
-    from equimanip.policies import config_class
-
     need = config_class("equact").cpu().n_points
     assert main(Args(only="equact cpu", repeats=1, n_points=16, json=True)) == 0
     rows = json.loads(capsys.readouterr().out)
