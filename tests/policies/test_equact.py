@@ -188,10 +188,10 @@ def test_learns_several_instructions_on_one_batch():
     """One batch, two instructions, the same observation asked for two different keyframes:
     after training, predict_action gives each sample its own keyframe (position within half the
     finest lattice's spacing through the offset, finger exact, rotation within a grid cell on
-    average)."""
+    average). The same points every step (no random input subsets): a test of memorising."""
     store = _store(n_episodes=2, n_points=32)
     torch.manual_seed(0)
-    policy = make_policy(EquActConfig.tiny(obs_keys=KEYS))
+    policy = make_policy(EquActConfig.tiny(obs_keys=KEYS, random_input_points=False))
     ds = policy.make_dataset(store)
     policy.fit_normalizer(ds)
     assert policy.language_table.vocabulary == INSTRUCTIONS == ds.vocabulary
@@ -313,6 +313,42 @@ def test_crop_is_a_ball_in_units_of_the_spread():
     assert bool(((few >= 3) & (few < 33)).all())
     nearest = points.norm(dim=-1).argmin(dim=1)
     assert all(int((i == n).sum()) == 6 for i, n in zip(few, nearest))
+
+
+@pytest.mark.parametrize("group", ["se3", "sim3"])
+def test_training_reads_random_input_subsets_that_move_with_the_scene(store, group):
+    """In training each step reads another random subset of the observed cloud (so farthest-
+    point sampling sees another cloud); the draw ignores the coordinates, so with the same seed
+    the canonical points of g·obs are those of obs rotated by R. Evaluation reads the evenly
+    spaced subset every time."""
+    policy = _policy(store, input_points=30)  # the store's clouds have 40 points
+    obs, _ = _batch(policy, store)
+    world = obs["obs/point_cloud"][:, -1]  # (b, 40, 3)
+
+    def cloud_points(o, seed):
+        torch.manual_seed(seed)
+        scene = policy.embedding(*_embedding_args(policy, o))
+        v = policy.config.virtual_points
+        return scene, scene.to_world(scene.xyz[:, v:])  # (b, 24, 3) world
+
+    policy.train()
+    (s1, p1), (_, p2) = cloud_points(obs, 1), cloud_points(obs, 2)
+    assert not torch.equal(p1, p2), "two training steps read the same points"
+    for p in (p1, p2):  # every read point is an observed one
+        gap = (p[:, :, None] - world[:, None]).norm(dim=-1).min(dim=-1).values  # (b, 24)
+        assert float(gap.max()) < 1e-12
+    g = random_group_elements(group, 1, seed=3)[0]
+    s_moved, _ = cloud_points(transform_obs(g, obs), 1)
+    torch.testing.assert_close(s_moved.xyz, s1.xyz @ g.rotation.T, rtol=0, atol=1e-12)
+    policy.eval()
+    (_, e1), (_, e2) = cloud_points(obs, 1), cloud_points(obs, 2)
+    torch.testing.assert_close(e1, e2, rtol=0, atol=0)
+
+
+def _embedding_args(policy, obs):
+    o = policy._read_obs(obs)
+    return (o["points"], o["agent"], o["gravity"], o["rgb"], o["centroid"], o["spread"],
+            policy.ref_spread, torch.float64)  # fmt: skip
 
 
 def test_save_load_round_trip(policy, store, tmp_path):

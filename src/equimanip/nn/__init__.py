@@ -16,7 +16,13 @@ from ._fem import FeatureEnhancement
 from ._film import DegreeScaleFiLM, EFiLM, iFiLM
 from ._linear import EquivariantLinear, check_sh_features
 from ._norm import EquivariantLayerNorm, EquivariantRMSNorm
-from ._points import evenly_spaced, farthest_point_sampling, gather_points, knn
+from ._points import (
+    evenly_spaced,
+    evenly_spaced_indices,
+    farthest_point_sampling,
+    gather_points,
+    knn,
+)
 from ._pool import SHMaxPool, SHUpsample
 from ._so2_conv import EdgeFrame, SO2Convolution, edge_frame, edge_rotation
 from ._spherical_conv import SphericalConv
@@ -65,6 +71,7 @@ __all__ = [
     "edge_frame",
     "edge_rotation",
     "evenly_spaced",
+    "evenly_spaced_indices",
     "farthest_point_sampling",
     "gather_points",
     "iFiLM",

@@ -13,7 +13,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["evenly_spaced", "farthest_point_sampling", "gather_points", "knn"]
+__all__ = [
+    "evenly_spaced",
+    "evenly_spaced_indices",
+    "farthest_point_sampling",
+    "gather_points",
+    "knn",
+]
 
 _KNN_CHUNK_ELEMENTS = 1 << 22  # bound on the (b, q_chunk, n) distance block held at once
 
@@ -126,14 +132,20 @@ def knn(query: Tensor, source: Tensor, k: int) -> tuple[Tensor, Tensor]:
     return idx, dist
 
 
+def evenly_spaced_indices(n: int, m: int, device: torch.device | None = None) -> Tensor:
+    """(m,) int64: m evenly spaced indices into n (rounded, increasing; all n when m >= n)."""
+    if m >= n:
+        return torch.arange(n, device=device)
+    return torch.linspace(0, n - 1, m, device=device).round().long()
+
+
 def evenly_spaced(x: Tensor, m: int | None) -> Tensor:
     """(..., n, d) -> (..., m, d): the points at m evenly spaced indices (rounded) when
     n > m > 0, else ``x`` itself (a cheap, deterministic subsample that keeps point order)."""
     n = x.shape[-2]
     if not m or n <= m:
         return x
-    idx = torch.linspace(0, n - 1, m, device=x.device).round().long()
-    return x.index_select(-2, idx)
+    return x.index_select(-2, evenly_spaced_indices(n, m, device=x.device))
 
 
 def gather_points(x: Tensor, idx: Tensor) -> Tensor:

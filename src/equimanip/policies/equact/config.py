@@ -43,6 +43,11 @@ class EquActConfig(PolicyConfig):
         input_points: at most this many points of the observed cloud, at evenly spaced indices
             (a choice independent of the coordinates: the symmetry stays exact; it bounds the
             cost of the crop and farthest-point sampling); 0 = all.
+        random_input_points: in training (``policy.train()``) the ``input_points`` are a
+            random subset instead (all points in a random order when ``input_points`` is 0), a
+            new draw per sample and step, so farthest-point sampling sees another cloud every
+            time: 10 demonstrations give 330 keyframes, and a fixed subset lets the network
+            memorise its exact points. Evaluation keeps the evenly spaced indices.
         n_points: cloud points kept, by farthest-point sampling of the cropped cloud: the
             EPTU's first level (with the virtual gripper points in front).
         crop_radius: the cloud is cropped to a ball around its centroid of this radius in units
@@ -91,6 +96,7 @@ class EquActConfig(PolicyConfig):
     n_action_steps: int = 1
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity", "point_rgb")
     input_points: int = 0
+    random_input_points: bool = True
     n_points: int = 2048
     crop_radius: float = 3.0
     virtual_points: int = 3

@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ...geometry import rotation_6d_to_matrix
-from ...nn import evenly_spaced, farthest_point_sampling, gather_points
+from ...nn import evenly_spaced, evenly_spaced_indices, farthest_point_sampling, gather_points
 from ..base import Policy, register_policy
 from ..components.language import build_language
 from ..equibot.encoder import check_finite, check_point_cloud
@@ -216,7 +216,8 @@ class EquActPolicy(Policy):
             )
         if pc.shape[1] < c.n_points:
             raise ValueError(self._too_few(pc.shape[1], "observation 'point_cloud'"))
-        pc = self._subsample(pc[..., :3])
+        idx = self._input_indices(pc)
+        pc = gather_points(pc[..., :3], idx)
         agent = self._get(obs, "agent_pos", b, 13)
         centroid, spread = check_point_cloud(pc, 0, name="point_cloud")  # float64
         out: dict[str, Tensor | None] = {
@@ -244,7 +245,7 @@ class EquActPolicy(Policy):
                     f"observation 'point_rgb' must be (b, 1, n, 3) like point_cloud's "
                     f"{(b, 1, n)}; got {tuple(rgb.shape)}"
                 )
-            out["rgb"] = self._subsample(rgb)
+            out["rgb"] = gather_points(rgb, idx)
         return out
 
     def _too_few(self, n: int, what: str) -> str:
@@ -256,8 +257,19 @@ class EquActPolicy(Policy):
         )
 
     def _subsample(self, x: Tensor) -> Tensor:
-        """(b, n, d) -> (b, m, d) at evenly spaced indices when n > input_points."""
+        """(b, n, d) -> (b, m, d) at evenly spaced indices when n > input_points (fitting and
+        the scene scale: deterministic, as at evaluation)."""
         return evenly_spaced(x, self.config.input_points)
+
+    def _input_indices(self, pc: Tensor) -> Tensor:
+        """Indices (b, m) of the cloud (b, n, d) the network reads: ``input_points`` evenly
+        spaced ones (all when 0 or n <= input_points), or in training with
+        ``random_input_points`` a random subset of as many, drawn per sample."""
+        c, (b, n) = self.config, pc.shape[:2]
+        m = min(c.input_points, n) if c.input_points else n
+        if self.training and c.random_input_points:
+            return torch.rand(b, n, device=pc.device).argsort(dim=1)[:, :m]
+        return evenly_spaced_indices(n, m, device=pc.device).expand(b, m)
 
     def _check_fitted(self) -> None:
         if torch.compiler.is_compiling():
