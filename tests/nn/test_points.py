@@ -43,6 +43,25 @@ def test_fps_invariant_under_rigid_motion():
     )
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fps_on_a_regular_pattern_is_the_same_in_a_rotated_copy(dtype):
+    """A 6 x 6 grid of points (as a ray-cast depth image gives) has many exactly equal
+    distances; a rotated copy breaks them by rounding. With the default tie tolerance every
+    rotation gives the canonical indices; with exact maxima only (tie_rtol=0) they differ."""
+    g = torch.arange(6, dtype=torch.float64) * 0.01
+    grid = torch.stack(torch.meshgrid(g, g, 0 * g, indexing="ij"), -1).reshape(1, -1, 3)
+    grid = (grid - grid.mean(1, keepdim=True)).to(dtype)
+    gens = [torch.Generator().manual_seed(s) for s in range(20)]
+    rotations = [SE3.random(generator=gen).rotation.to(dtype) for gen in gens]
+    for tol, same in ((None, 20), (0.0, 0)):
+        ref = farthest_point_sampling(grid, 20, tie_rtol=tol)
+        hits = [torch.equal(ref, farthest_point_sampling(grid @ r.T, 20, tie_rtol=tol))
+                for r in rotations]  # fmt: skip
+        assert sum(hits) == same, (dtype, tol, sum(hits))
+    with pytest.raises(ValueError, match="tie_rtol"):
+        farthest_point_sampling(grid, 2, tie_rtol=1.5)
+
+
 @pytest.mark.parametrize("chunk", [None, 7])
 def test_knn_matches_brute_force(monkeypatch, chunk):
     import equimanip.nn._points as P

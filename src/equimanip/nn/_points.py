@@ -21,6 +21,8 @@ __all__ = [
     "knn",
 ]
 
+# farthest-point sampling: relative tolerance of a tie per dtype (see its docstring)
+_FPS_TIE_RTOL = {torch.float64: 1e-9, torch.float32: 1e-4}
 _KNN_CHUNK_ELEMENTS = 1 << 22  # bound on the (b, q_chunk, n) distance block held at once
 
 
@@ -49,6 +51,7 @@ def farthest_point_sampling(
     *,
     start: str | torch.Generator = "first",
     generator: torch.Generator | None = None,
+    tie_rtol: float | None = None,
 ) -> Tensor:
     """Batched farthest-point sampling.
 
@@ -59,10 +62,17 @@ def farthest_point_sampling(
             only on the point order and pairwise distances, so it commutes with rigid motions);
             "random" (or a `torch.Generator`) draws the start index uniformly per batch element.
         generator: generator for `start="random"`.
+        tie_rtol: squared distances within this relative tolerance of the largest count as a
+            tie, and a tie goes to the lowest index. A regular point pattern (a ray-cast depth
+            image, a grid) has many exact ties that a rotated copy of the same points breaks
+            by rounding, in another order: without a tolerance the samples of a moved scene
+            differ. Default (None): 1e-9 in float64, 1e-4 in float32, 1e-2 otherwise — far
+            above the rounding of the distances, far below any real difference; 0: exact
+            maxima only.
 
     Returns:
         (b, m) int64 indices into n; sample 0 is the start, sample i maximises the distance to
-        samples 0..i-1 (ties go to the lowest index).
+        samples 0..i-1 (ties within ``tie_rtol`` go to the lowest index).
     """
     _check_xyz("xyz", xyz)
     b, n, _ = xyz.shape
@@ -76,6 +86,10 @@ def farthest_point_sampling(
         cur = torch.randint(n, (b,), generator=generator, device="cpu").to(xyz.device)
     else:
         raise ValueError(f"start must be 'first', 'random' or a torch.Generator, got {start!r}")
+    if tie_rtol is None:
+        tie_rtol = _FPS_TIE_RTOL.get(xyz.dtype, 1e-2)
+    if not (0.0 <= tie_rtol < 1.0):
+        raise ValueError(f"tie_rtol must be in [0, 1); got {tie_rtol!r}")
     idx = torch.empty(b, m, dtype=torch.long, device=xyz.device)
     min_d2 = torch.full((b, n), float("inf"), dtype=xyz.dtype, device=xyz.device)
     ar = torch.arange(b, device=xyz.device)
@@ -83,7 +97,11 @@ def farthest_point_sampling(
         idx[:, i] = cur
         d2 = (xyz - xyz[ar, cur].unsqueeze(1)).square().sum(-1)  # (b, n)
         min_d2 = torch.minimum(min_d2, d2)
-        cur = min_d2.argmax(-1)
+        if tie_rtol > 0.0:  # the first index within the tolerance of the maximum
+            near = min_d2 >= min_d2.amax(-1, keepdim=True) * (1.0 - tie_rtol)
+            cur = near.to(torch.uint8).argmax(-1)
+        else:
+            cur = min_d2.argmax(-1)
     return idx
 
 
