@@ -53,6 +53,11 @@ def test_evaluate_writes_results_table_chart(tmp_path):
     table = (tmp_path / "results.md").read_text()
     assert "| canonical | 50% (5/10) | 24–76% | 10 | 5.5 |" in table
     assert table == markdown_table(res)
+    assert "Same outcome as `canonical`, seed by seed: se3 10/10." in table
+    flipped = json.loads(json.dumps(res))  # one se3 seed with the other outcome
+    first = flipped["settings"]["se3"]["results"][0]
+    first["success"] = not first["success"]
+    assert "seed by seed: se3 9/10." in markdown_table(flipped)
     png = (tmp_path / "success_rate.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
     gif = (tmp_path / "gifs" / "canonical_10000.gif").read_bytes()

@@ -41,6 +41,9 @@ def markdown_table(results: dict[str, Any]) -> str:
             f"{_pct(r['ci_low'])}–{_pct(r['ci_high'])}% | {r['episodes']} | "
             f"{r['mean_steps']:.1f} |"
         )
+    agreement = _seed_agreement(results["settings"])
+    if agreement:
+        lines += ["", agreement]
     if results.get("partial"):
         f = results.get("failure") or {}
         at = (
@@ -50,6 +53,26 @@ def markdown_table(results: dict[str, Any]) -> str:
         )
         lines += ["", f"**PARTIAL**: the evaluation stopped at {at}: {f.get('reason', '?')}"]
     return "\n".join(lines) + "\n"
+
+
+def _seed_agreement(settings: dict[str, Any]) -> str:
+    """ "Same outcome as `canonical`, seed by seed: se3 43/50, ..." over the seeds both settings
+    ran (the first setting is the reference); "" with fewer than two settings with episodes.
+    An exactly equivariant policy in an exactly symmetric benchmark can still differ on a seed
+    (a discrete choice with a near-tie); this line says on how many."""
+    outcome = {
+        name: {e["seed"]: bool(e["success"]) for e in r.get("results", [])}
+        for name, r in settings.items()
+    }
+    names = [n for n, o in outcome.items() if o]
+    if len(names) < 2:
+        return ""
+    ref, parts = outcome[names[0]], []
+    for name in names[1:]:
+        seeds = ref.keys() & outcome[name].keys()
+        same = sum(ref[s] == outcome[name][s] for s in seeds)
+        parts.append(f"{name} {same}/{len(seeds)}")
+    return f"Same outcome as `{names[0]}`, seed by seed: " + ", ".join(parts) + "."
 
 
 def plot_success(results: dict[str, Any], path: str | os.PathLike) -> Path:
