@@ -345,6 +345,33 @@ def test_training_reads_random_input_subsets_that_move_with_the_scene(store, gro
     torch.testing.assert_close(e1, e2, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("group", ["se3", "sim3"])
+def test_a_regular_float32_cloud_samples_the_same_points_when_moved(store, group, monkeypatch):
+    """A cloud on a regular grid (as ray-cast cameras give), observed in float32 before and
+    after g: the first level's points are the same ones (ties within float32's rounding go to
+    the lowest index). With float64's tolerance on the promoted float32 points they are not."""
+    policy = _policy(store)
+    obs, _ = _batch(policy, store, dtype=torch.float32)
+    b = obs["obs/point_cloud"].shape[0]
+    u = torch.arange(8, dtype=torch.float64) * 0.02
+    grid = torch.stack(torch.meshgrid(u[:5], u, 0 * u[:1], indexing="ij"), -1).reshape(40, 3)
+    obs["obs/point_cloud"] = (grid + 0.1).to(torch.float32).expand(b, 1, 40, 3).contiguous()
+
+    def canonical_points(o):
+        return policy.embedding(*_embedding_args(policy, o)[:-1], torch.float32).xyz
+
+    def mismatches():
+        bad = 0
+        for g in random_group_elements(group, 4, seed=5):
+            moved = canonical_points(transform_obs(g, obs))
+            bad += int((moved - canonical_points(obs) @ g.rotation.T).abs().max() > 1e-5)
+        return bad
+
+    assert mismatches() == 0
+    monkeypatch.setattr("equimanip.policies.equact.embed.fps_tie_rtol", lambda dtype: 1e-9)
+    assert mismatches() > 0
+
+
 def _embedding_args(policy, obs):
     o = policy._read_obs(obs)
     return (o["points"], o["agent"], o["gravity"], o["rgb"], o["centroid"], o["spread"],

@@ -20,6 +20,7 @@ from ._points import (
     evenly_spaced,
     evenly_spaced_indices,
     farthest_point_sampling,
+    fps_tie_rtol,
     gather_points,
     knn,
 )
@@ -73,6 +74,7 @@ __all__ = [
     "evenly_spaced",
     "evenly_spaced_indices",
     "farthest_point_sampling",
+    "fps_tie_rtol",
     "gather_points",
     "iFiLM",
     "knn",

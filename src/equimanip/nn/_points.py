@@ -17,6 +17,7 @@ __all__ = [
     "evenly_spaced",
     "evenly_spaced_indices",
     "farthest_point_sampling",
+    "fps_tie_rtol",
     "gather_points",
     "knn",
 ]
@@ -43,6 +44,13 @@ def check_finite(name: str, x: Tensor) -> None:
         return
     if not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} contains NaN or inf values")
+
+
+def fps_tie_rtol(dtype: torch.dtype) -> float:
+    """The tie tolerance of :func:`farthest_point_sampling` for points known to ``dtype``'s
+    precision: pass the *observation's* dtype when float32 points were promoted to float64
+    (their rounding, not float64's, decides which distances are really equal)."""
+    return _FPS_TIE_RTOL.get(dtype, 1e-2)
 
 
 def farthest_point_sampling(
@@ -87,7 +95,7 @@ def farthest_point_sampling(
     else:
         raise ValueError(f"start must be 'first', 'random' or a torch.Generator, got {start!r}")
     if tie_rtol is None:
-        tie_rtol = _FPS_TIE_RTOL.get(xyz.dtype, 1e-2)
+        tie_rtol = fps_tie_rtol(xyz.dtype)
     if not (0.0 <= tie_rtol < 1.0):
         raise ValueError(f"tie_rtol must be in [0, 1); got {tie_rtol!r}")
     idx = torch.empty(b, m, dtype=torch.long, device=xyz.device)

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from ...geometry import rotation_6d_to_matrix
-from ...nn import farthest_point_sampling, gather_points
+from ...nn import farthest_point_sampling, fps_tie_rtol, gather_points
 
 __all__ = ["Scene", "SceneEmbedding", "crop_and_sample", "gripper_rotation"]
 
@@ -41,7 +41,9 @@ class Scene:
     gripper (b, 3, 3) float64: the latest gripper rotation (world, orthonormalized);
     frame (b, 3, 3) float64: the frame of the candidate lattices and the rotation grid
     (``gripper``, or the identity for ``grid_frame="world"``); xyz (b, S0, 3) float64 canonical;
-    feat (b, S0, 4, c_in) the network's dtype; tcp (b, 3) float64 canonical.
+    feat (b, S0, 4, c_in) the network's dtype; tcp (b, 3) float64 canonical; tie_rtol: the
+    farthest-point samplings' tie tolerance, from the observed cloud's dtype (float32 clouds
+    promoted to float64 keep float32's rounding: a moved scene's near-ties differ by that).
     """
 
     centre: Tensor
@@ -51,6 +53,7 @@ class Scene:
     xyz: Tensor
     feat: Tensor
     tcp: Tensor
+    tie_rtol: float = 0.0
 
     def to_world(self, x: Tensor) -> Tensor:
         """Canonical (b, q, 3) -> world (b, q, 3), float64."""
@@ -68,13 +71,16 @@ def gripper_rotation(agent: Tensor) -> Tensor:
     return rotation_6d_to_matrix(torch.cat([r[..., 0], r[..., 1]], dim=-1))
 
 
-def crop_and_sample(points: Tensor, radius: float | Tensor, m: int) -> Tensor:
+def crop_and_sample(
+    points: Tensor, radius: float | Tensor, m: int, tie_rtol: float | None = None
+) -> Tensor:
     """Indices (b, m) into ``points`` (b, n, 3) (canonical, centred on the cloud's centroid):
     farthest-point samples of the points within ``radius`` of the origin (radius <= 0: all).
 
     Points outside the ball are replaced by the point nearest the origin (always inside), so
     the shape stays fixed and a cropped point is never sampled unless fewer than m are inside
-    (then copies of that point fill up, and every copy is an exact duplicate)."""
+    (then copies of that point fill up, and every copy is an exact duplicate). ``tie_rtol``:
+    :func:`~equimanip.nn.farthest_point_sampling`'s."""
     b, n, _ = points.shape
     ar = torch.arange(n, device=points.device).expand(b, n)
     if isinstance(radius, Tensor) or radius > 0:
@@ -82,7 +88,7 @@ def crop_and_sample(points: Tensor, radius: float | Tensor, m: int) -> Tensor:
         keep = d <= radius
         nearest = d.argmin(dim=1, keepdim=True)  # (b, 1)
         ar = torch.where(keep, ar, nearest)
-    sel = farthest_point_sampling(gather_points(points, ar), m)  # (b, m) into ar
+    sel = farthest_point_sampling(gather_points(points, ar), m, tie_rtol=tie_rtol)  # into ar
     return ar.gather(1, sel)
 
 
@@ -136,7 +142,8 @@ class SceneEmbedding(nn.Module):
         scale = spread / ref_spread.to(f64)  # (b,)
         cloud = (points.to(f64) - centroid[:, None]) / scale[:, None, None]  # (b, n, 3)
         radius = self.crop_radius * ref_spread.to(f64) if self.crop_radius > 0 else 0.0
-        idx = crop_and_sample(cloud, radius, self.n_points)  # (b, N)
+        tie_rtol = fps_tie_rtol(points.dtype)  # the observation's precision, not float64's
+        idx = crop_and_sample(cloud, radius, self.n_points, tie_rtol)  # (b, N)
         cloud = gather_points(cloud, idx)
 
         rot = gripper_rotation(agent)  # (b, 3, 3)
@@ -176,4 +183,5 @@ class SceneEmbedding(nn.Module):
             xyz=xyz,
             feat=feat.to(dtype),
             tcp=tcp,
+            tie_rtol=tie_rtol,
         )

@@ -36,8 +36,9 @@ __all__ = ["EPTU"]
 class EPTU(nn.Module):
     """See the module docstring.
 
-    forward(xyz (b, S0, 3) canonical, feat (b, S0, 4, c_in), cond (b, cond_dim))
-        -> (b, S0, (lmax+1)**2, channels[0]).
+    forward(xyz (b, S0, 3) canonical, feat (b, S0, 4, c_in), cond (b, cond_dim), tie_rtol)
+        -> (b, S0, (lmax+1)**2, channels[0]); ``tie_rtol``: the farthest-point samplings' tie
+        tolerance (``Scene.tie_rtol``; None: from xyz's dtype).
     """
 
     def __init__(
@@ -97,7 +98,9 @@ class EPTU(nn.Module):
     def out_channels(self) -> int:
         return self.channels[0]
 
-    def forward(self, xyz: Tensor, feat: Tensor, cond: Tensor) -> Tensor:
+    def forward(
+        self, xyz: Tensor, feat: Tensor, cond: Tensor, tie_rtol: float | None = None
+    ) -> Tensor:
         m = (self.lmax + 1) ** 2
         h = self.embed(feat)  # (b, S0, 4, C0)
         h = torch.cat([h, h.new_zeros(*h.shape[:2], m - 4, h.shape[-1])], dim=-2)
@@ -105,7 +108,7 @@ class EPTU(nn.Module):
         h = self.stem(xyz, h, xyz, h, nbr, cond=cond)
         points, feats, neighbours = [xyz], [h], [nbr]
         for i, blk in enumerate(self.down, start=1):
-            sub = farthest_point_sampling(points[-1], self.samples[i - 1])  # (b, S_i)
+            sub = farthest_point_sampling(points[-1], self.samples[i - 1], tie_rtol=tie_rtol)
             x = gather_points(points[-1], sub)
             pooled = self.pool(points[-1], feats[-1], x)  # (b, S_i, M, C_{i-1})
             nbr, _ = knn(x, x, self.k)

@@ -298,12 +298,14 @@ class EquActPolicy(Policy):
             self.ref_spread, dtype,
         )  # fmt: skip
         cond = self.language(tokens.to(dtype), mask)
-        return scene, cond, self.eptu(scene.xyz, scene.feat, cond)
+        return scene, cond, self.eptu(scene.xyz, scene.feat, cond, tie_rtol=scene.tie_rtol)
 
     def cloud_candidates(self, scene: Scene) -> Tensor:
         """Level-1 translation candidates (b, K1, 3) canonical: farthest-point samples of the
         first level (the TCP's virtual point first)."""
-        idx = farthest_point_sampling(scene.xyz, self.config.trans_candidates[0])
+        idx = farthest_point_sampling(
+            scene.xyz, self.config.trans_candidates[0], tie_rtol=scene.tie_rtol
+        )
         return gather_points(scene.xyz, idx)
 
     def lattice_spacing(self, level: int) -> float:
