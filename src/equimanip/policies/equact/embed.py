@@ -53,7 +53,7 @@ class Scene:
     xyz: Tensor
     feat: Tensor
     tcp: Tensor
-    tie_rtol: float = 0.0
+    tie_rtol: float
 
     def to_world(self, x: Tensor) -> Tensor:
         """Canonical (b, q, 3) -> world (b, q, 3), float64."""
