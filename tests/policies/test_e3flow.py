@@ -108,6 +108,7 @@ def _network_check(pol, name, dtypes=(torch.float64,), **kw):
         ("e3flow", "se3", {}),
         ("e3flow", "sim3", {}),
         ("e3flow", "sim3", {"obs_keys": ("point_cloud", "agent_pos", "point_rgb", "wrist_rgb")}),
+        ("e3flow", "sim3", {"encoder_gripper_axes": False}),
         ("sdp", "se3", {}),
         ("sdp", "sim3", {}),
     ],
@@ -168,6 +169,33 @@ def test_encoder_condition_rotates_and_its_check_fails_on_a_world_axis_input():
             group="so3",
             n_elements=2,
         )
+
+
+@pytest.mark.parametrize("name", ["e3flow", "sdp"])
+def test_encoder_without_gripper_axes_does_not_see_the_grippers_orientation(name):
+    """encoder_gripper_axes=False: turning the gripper in place (scene, gravity, finger and
+    position unchanged) leaves the point encoding as it was, while the condition (its proprio)
+    still changes; with the axes in every point (the default) the encoding changes too."""
+    from equimanip.geometry import random_rotation_matrix
+
+    data = _batch()
+    agent = data["obs/agent_pos"]
+    turn = random_rotation_matrix(B, generator=torch.Generator().manual_seed(5))
+    rot = turn[:, None] @ agent[..., 3:12].unflatten(-1, (3, 3))
+    turned = torch.cat([agent[..., :3], rot.flatten(-2), agent[..., 12:]], dim=-1)
+    for axes in (False, True):
+        pol = _fitted(name, encoder_gripper_axes=axes)
+        seen = []
+        pol.encoder.register_forward_hook(lambda m, i, out: seen.append(out))
+        obs, obs_turned = _obs(pol, data), _obs(pol, data, **{"obs/agent_pos": turned})
+        with torch.no_grad():
+            cond = [pol.condition(o)["cond_sh"] for o in (obs, obs_turned)]
+        assert (cond[0] - cond[1]).abs().max() > 1e-3, "the condition ignores the gripper's axes"
+        change = float((seen[0] - seen[1]).abs().max() / seen[0].abs().max())
+        if axes:
+            assert change > 1e-3, "the default encoder should see the gripper's axes"
+        else:
+            assert change < 1e-12, f"the encoding changed by {change:.3g} (relative)"
 
 
 def test_unet_is_so3_equivariant_and_needs_its_condition():
@@ -476,3 +504,5 @@ def test_configs_and_presets():
     sched = sdp_preset("paper").scheduler
     assert (sched.kind, sched.num_inference_steps) == ("ddpm", 100)
     assert E3FlowConfig() == paper  # the defaults are the paper's (the trainer's "default")
+    with pytest.raises(ValueError, match="encoder_gripper_axes"):
+        E3FlowConfig.tiny(encoder_gripper_axes=1)

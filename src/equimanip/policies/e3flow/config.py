@@ -76,6 +76,11 @@ class SphericalPolicyConfig(PolicyConfig):
             copies of the batch, so a step sees that many denoising targets per observation
             for the cost of a wider U-Net batch (on a CPU the small layers cost per call more
             than per sample: 2 draws cost ~1.2x a step of 1 at the `cpu` sizes, batch 16).
+        encoder_gripper_axes: the gripper's x / y axes as l = 1 inputs of every point of the
+            encoder (True), or only in the condition's proprio (False, as EquiBot's default
+            ``encoder_context=False``): without them the scene's encoding does not depend on
+            the gripper's orientation, and a scene turned about the gripper (a fixture at
+            another azimuth) is encoded as the turned encoding, exactly.
     """
 
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
@@ -94,6 +99,7 @@ class SphericalPolicyConfig(PolicyConfig):
     time_embed_dim: int = 128
     position_margin: float = 1.0
     noise_draws: int = 1
+    encoder_gripper_axes: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -103,6 +109,8 @@ class SphericalPolicyConfig(PolicyConfig):
         self.unet_widths = tuple(self.unet_widths)
         for f in ("lmax", "cond_channels", "knn_k", "heads", "n_rbf", "kernel_size", "noise_draws"):
             _pos_int(who, f, getattr(self, f))
+        if not isinstance(self.encoder_gripper_axes, bool):
+            raise ValueError(f"{who}.{self.encoder_gripper_axes=} must be a bool")
         _pos_ints(who, "encoder_samples", self.encoder_samples)
         _pos_ints(who, "encoder_channels", self.encoder_channels, 2)
         _pos_ints(who, "unet_widths", self.unet_widths)

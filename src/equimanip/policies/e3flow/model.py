@@ -115,7 +115,8 @@ class SphericalPolicy(Policy):
             r_max=c.edge_r_max,
             activation=c.activation,
             point_features=3 if self.observes_rgb else 0,
-            context_vectors=2 + int(self.observes_gravity),  # gripper x, y axes (+ gravity)
+            # gripper x, y axes (unless encoder_gripper_axes=False) and gravity
+            context_vectors=2 * int(c.encoder_gripper_axes) + int(self.observes_gravity),
             context_scalars=1,  # finger opening
         )
         # reference size of the scene (mean cloud spread at fit; NaN until fitted), saved
@@ -352,7 +353,8 @@ class SphericalPolicy(Policy):
         vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centre, scale)
         vec, sca = _unflat(self.normalizer.normalize(AGENT_KEY, _flat(vec, sca).to(dtype)))
         gravity = [] if o["gravity"] is None else [o["gravity"].to(dtype)]
-        context = torch.cat([vec[:, -1, 1:], *gravity], dim=1)  # (b, 2 [+1], 3) directions
+        axes = [vec[:, -1, 1:]] if c.encoder_gripper_axes else []
+        context = torch.cat([*axes, *gravity], dim=1) if axes or gravity else None  # (b, v, 3)
         enc = self.encoder(points, o["rgb"], context, sca[:, -1])  # (b, M, cond_channels)
         prop = pack_sh(torch.cat([vec.flatten(1, 2), *gravity], dim=1), sca.flatten(1), c.lmax)
         cond_sh = torch.cat([enc, prop], dim=-1)  # (b, M, cond_channels + n_prop)
