@@ -186,7 +186,7 @@ def test_encoder_without_gripper_axes_does_not_see_the_grippers_orientation(name
     for axes in (False, True):
         pol = _fitted(name, encoder_gripper_axes=axes)
         seen = []
-        pol.encoder.register_forward_hook(lambda m, i, out: seen.append(out))
+        pol.encoder.register_forward_hook(lambda m, i, out, seen=seen: seen.append(out))
         obs, obs_turned = _obs(pol, data), _obs(pol, data, **{"obs/agent_pos": turned})
         with torch.no_grad():
             cond = [pol.condition(o)["cond_sh"] for o in (obs, obs_turned)]

@@ -101,6 +101,39 @@ def test_q_values_are_invariant(policy, store):
     assert_equivariant(q, _scene(obs), _SCENE_TYPES, (Invariant(),) * 5, n_elements=4)
 
 
+def test_colour_queries_keep_the_q_values_invariant_and_follow_the_instruction(store):
+    """colour_queries: still invariant under rigid motions (float64, float32); the extra
+    channels depend on the instruction, are zero on the virtual points and peak on the points
+    of the queried colour."""
+    policy = _policy(store, colour_queries=2)
+    obs, _ = _batch(policy, store)
+    q = _Q(policy, obs["obs/instruction_id"])
+    assert_equivariant(q, _scene(obs), _SCENE_TYPES, (Invariant(),) * 5, n_elements=3)
+    with torch.no_grad():
+        scene, cond, _ = policy.encode(obs)
+        feat = policy._colour_match(scene, cond)
+        c_in, v = scene.feat.shape[-1], policy.config.virtual_points
+        assert feat.shape[-1] == c_in + 2 and torch.equal(feat[..., :c_in], scene.feat)
+        extra = feat[:, :, 0, c_in:]
+        assert torch.equal(feat[:, :, 1:, c_in:], torch.zeros_like(feat[:, :, 1:, c_in:]))
+        assert float(extra[:, :v].abs().max()) == 0.0
+        other = policy.encode({**obs, "obs/instruction_id": 1 - obs["obs/instruction_id"]})
+        moved = policy._colour_match(other[0], other[1])[:, :, 0, c_in:]
+        assert float((moved - extra).abs().max()) > 1e-4, "the channels ignore the instruction"
+        # a query of one point's exact colour: that point matches fully
+        policy = copy.deepcopy(policy)
+        policy.colour_query.weight.zero_()
+        target = scene.colour[0, v]  # the first cloud point of the first sample
+        policy.colour_query.bias.copy_(
+            torch.cat([torch.logit(target.clamp(1e-4, 1 - 1e-4)), torch.zeros(1)]).repeat(2)
+        )
+        pinned = policy._colour_match(scene, cond)[:, :, 0, c_in:]
+    torch.testing.assert_close(pinned[0, v], torch.ones(2, dtype=pinned.dtype), atol=1e-3, rtol=0)
+    assert float(pinned[0, v:].min()) < 0.9, "every point matched: the widths are too wide"
+    with pytest.raises(ValueError, match="colour_queries"):
+        EquActConfig.tiny(colour_queries=2)  # tiny observes no colours
+
+
 def test_world_axis_grid_fails_the_same_checks(store):
     policy = _policy(store, grid_frame="world")
     obs, _ = _batch(policy, store)

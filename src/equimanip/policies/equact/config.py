@@ -87,6 +87,11 @@ class EquActConfig(PolicyConfig):
             (the latest gripper rotation: moves with the scene, exact argmax equivariance) or
             "world" (the world axes: not equivariant; an ablation the tests show failing).
         language: the instruction branch ("auto" is resolved when the config is built).
+        colour_queries: K > 0 (needs "point_rgb"; beyond the paper): the instruction's
+            condition gives K colours q_k and widths w_k (a linear map), and every cloud point
+            gets K more l = 0 inputs exp(-|rgb - q_k|^2 / 2 w_k^2), so that "the red block"
+            can mark the red points before the first layer instead of through the iFiLM
+            modulations alone; invariant, like the colours and the instruction. 0: none.
         max_keyframes: keyframe budget per episode of the controller.
     """
 
@@ -128,6 +133,7 @@ class EquActConfig(PolicyConfig):
     rot_refine_top: int = 4
     grid_frame: str = "gripper"
     language: LanguageConfig = field(default_factory=LanguageConfig)
+    colour_queries: int = 0
     max_keyframes: int = 12
 
     def __post_init__(self) -> None:
@@ -157,7 +163,7 @@ class EquActConfig(PolicyConfig):
                   "trans_channels", "trans_k", "rot_lmax", "rot_channels", "rot_k",
                   "rot_refine_top", "max_keyframes"):  # fmt: skip
             _pos_int(f, getattr(self, f))
-        for f in ("mmax", "rot_mmax", "rot_refine_steps"):
+        for f in ("mmax", "rot_mmax", "rot_refine_steps", "colour_queries"):
             _pos_int(f, getattr(self, f), 0)
         for f in ("virtual_spacing", "r_max", "trans_r_max", "rot_r_max", "rot_label_deg"):
             _pos_float(f, getattr(self, f))
@@ -165,6 +171,10 @@ class EquActConfig(PolicyConfig):
         if self.input_points and self.input_points < self.n_points:
             raise ValueError(
                 f"EquActConfig: {self.input_points=} must be 0 (all) or >= {self.n_points=}"
+            )
+        if self.colour_queries and "point_rgb" not in self.obs_keys:
+            raise ValueError(
+                f"EquActConfig: {self.colour_queries=} needs 'point_rgb' in {self.obs_keys=}"
             )
         if not isinstance(self.trans_offset, bool):
             raise ValueError(f"EquActConfig.{self.trans_offset=} must be a bool")

@@ -43,7 +43,9 @@ class Scene:
     (``gripper``, or the identity for ``grid_frame="world"``); xyz (b, S0, 3) float64 canonical;
     feat (b, S0, 4, c_in) the network's dtype; tcp (b, 3) float64 canonical; tie_rtol: the
     farthest-point samplings' tie tolerance, from the observed cloud's dtype (float32 clouds
-    promoted to float64 keep float32's rounding: a moved scene's near-ties differ by that).
+    promoted to float64 keep float32's rounding: a moved scene's near-ties differ by that);
+    colour (b, S0, 3) float64, the points' colours (zero on the virtual points), or None when
+    the policy does not observe them.
     """
 
     centre: Tensor
@@ -54,6 +56,7 @@ class Scene:
     feat: Tensor
     tcp: Tensor
     tie_rtol: float
+    colour: Tensor | None
 
     def to_world(self, x: Tensor) -> Tensor:
         """Canonical (b, q, 3) -> world (b, q, 3), float64."""
@@ -159,9 +162,11 @@ class SceneEmbedding(nn.Module):
         is_virtual[:, :v] = 1.0
         opening = (2.0 * agent[:, 12:13].to(f64) - 1.0) * is_virtual  # (b, S0)
         scalars = [torch.ones_like(is_virtual), is_virtual, opening]
+        colour = None
         if self.rgb:
             colour = gather_points(rgb.to(f64), idx)  # (b, N, 3)
-            scalars += list(torch.cat([colour.new_zeros(b, v, 3), colour], dim=1).unbind(-1))
+            colour = torch.cat([colour.new_zeros(b, v, 3), colour], dim=1)  # (b, S0, 3)
+            scalars += list(colour.unbind(-1))
         if v > 1:
             one_hot = torch.eye(v, dtype=f64, device=points.device)  # (v, v)
             pad = one_hot.new_zeros(s0 - v, v)
@@ -184,4 +189,5 @@ class SceneEmbedding(nn.Module):
             feat=feat.to(dtype),
             tcp=tcp,
             tie_rtol=tie_rtol,
+            colour=colour,
         )

@@ -76,8 +76,11 @@ class EquActPolicy(Policy):
             rgb=self.observes_rgb,
             grid_frame=c.grid_frame,
         )
+        # the instruction's colours and widths (beyond the paper; see EquActConfig)
+        k = c.colour_queries
+        self.colour_query = torch.nn.Linear(d, 4 * k) if k else None
         self.eptu = EPTU(
-            c_in=self.embedding.c_in,
+            c_in=self.embedding.c_in + k,
             lmax=c.lmax,
             mmax=c.mmax,
             channels=c.channels,
@@ -298,7 +301,25 @@ class EquActPolicy(Policy):
             self.ref_spread, dtype,
         )  # fmt: skip
         cond = self.language(tokens.to(dtype), mask)
-        return scene, cond, self.eptu(scene.xyz, scene.feat, cond, tie_rtol=scene.tie_rtol)
+        feat = scene.feat if self.colour_query is None else self._colour_match(scene, cond)
+        return scene, cond, self.eptu(scene.xyz, feat, cond, tie_rtol=scene.tie_rtol)
+
+    def _colour_match(self, scene: Scene, cond: Tensor) -> Tensor:
+        """The scene's inputs (b, S0, 4, c_in) with K more l = 0 channels: each cloud point's
+        match exp(-|rgb - q_k|^2 / 2 w_k^2) to the instruction's colours q_k (b, K, 3) in
+        [0, 1] and widths w_k (b, K) (zero on the virtual points) -> (b, S0, 4, c_in + K)."""
+        b, s0, rows, _ = scene.feat.shape
+        k = self.config.colour_queries
+        out = self.colour_query(cond).unflatten(-1, (k, 4))  # (b, K, 4)
+        query = torch.sigmoid(out[..., :3])
+        width = F.softplus(out[..., 3] - 1.5) + 0.05  # ~0.25 at the start
+        colour = scene.colour.to(query.dtype)  # (b, S0, 3)
+        d2 = (colour[:, :, None] - query[:, None]).square().sum(-1)  # (b, S0, K)
+        match = torch.exp(-d2 / (2 * width[:, None].square()))
+        extra = match.new_zeros(b, s0, rows, k)
+        v = self.config.virtual_points  # the virtual gripper points lead; they have no colour
+        extra[:, v:, 0] = match[:, v:]
+        return torch.cat([scene.feat, extra], dim=-1)
 
     def cloud_candidates(self, scene: Scene) -> Tensor:
         """Level-1 translation candidates (b, K1, 3) canonical: farthest-point samples of the
