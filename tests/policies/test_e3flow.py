@@ -17,7 +17,7 @@ from equimanip.policies.e3flow import (
     sdp_preset,
 )
 from equimanip.policies.e3flow.model import ACTION_KEY, _unflat
-from equimanip.policies.equivariance import policy_equivariance_error
+from equimanip.policies.equivariance import policy_equivariance_error, transform_obs
 from equimanip.testing import (
     SH,
     AgentPos,
@@ -26,6 +26,7 @@ from equimanip.testing import (
     Invariant,
     PointCloud,
     assert_equivariant,
+    random_group_elements,
 )
 
 B, T, N, H, IMG = 2, 2, 32, 8, 84
@@ -196,6 +197,39 @@ def test_encoder_without_gripper_axes_does_not_see_the_grippers_orientation(name
             assert change > 1e-3, "the default encoder should see the gripper's axes"
         else:
             assert change < 1e-12, f"the encoding changed by {change:.3g} (relative)"
+
+
+@pytest.mark.parametrize("group", ["se3", "sim3"])
+def test_training_reads_random_input_subsets_that_move_with_the_scene(group):
+    """random_input_points: in training each call reads another random subset of the latest
+    cloud, colours with their points; the draw ignores the coordinates, so with the same seed
+    g·obs reads g·(the same points). Evaluation reads the evenly spaced subset every time."""
+    keys = ("point_cloud", "agent_pos", "gravity", "point_rgb")
+    pol = _fitted("sdp", obs_keys=keys, random_input_points=True, encoder_points=24)
+    obs = _obs(pol, _batch())
+    world, colours = obs["obs/point_cloud"][:, -1], obs["obs/point_rgb"][:, -1]  # (b, 32, .)
+
+    def read(o, seed):
+        torch.manual_seed(seed)
+        r = pol._read_obs(o)
+        return r["points"], r["rgb"]  # (b, 24, 3) each
+
+    pol.train()
+    (p1, c1), (p2, _) = read(obs, 1), read(obs, 2)
+    assert p1.shape == (B, 24, 3) and not torch.equal(p1, p2), "two steps read the same points"
+    nearest = (p1[:, :, None] - world[:, None]).norm(dim=-1).min(dim=-1)  # (b, 24)
+    assert float(nearest.values.max()) == 0.0  # every read point is an observed one
+    torch.testing.assert_close(
+        c1, torch.gather(colours, 1, nearest.indices[..., None].expand(-1, -1, 3))
+    )
+    g = random_group_elements(group, 1, seed=3)[0]
+    moved, _ = read(transform_obs(g, obs), 1)
+    torch.testing.assert_close(moved, g.to(torch.float64).apply_points(p1), rtol=0, atol=1e-12)
+    pol.eval()
+    torch.testing.assert_close(read(obs, 1), read(obs, 2), rtol=0, atol=0)
+    pol.config.random_input_points = False
+    pol.train()
+    torch.testing.assert_close(read(obs, 1), read(obs, 2), rtol=0, atol=0)
 
 
 def test_unet_is_so3_equivariant_and_needs_its_condition():

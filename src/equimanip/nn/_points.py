@@ -165,6 +165,12 @@ def evenly_spaced_indices(n: int, m: int, device: torch.device | None = None) ->
     return torch.linspace(0, n - 1, m, device=device).round().long()
 
 
+def random_subset_indices(b: int, n: int, m: int, device: torch.device | None = None) -> Tensor:
+    """(b, m) int64: for each of b samples its own m distinct indices into n in a random order
+    (a training augmentation that ignores the coordinates, so a symmetry stays exact)."""
+    return torch.rand(b, n, device=device).argsort(dim=1)[:, : min(m, n)]
+
+
 def evenly_spaced(x: Tensor, m: int | None) -> Tensor:
     """(..., n, d) -> (..., m, d): the points at m evenly spaced indices (rounded) when
     n > m > 0, else ``x`` itself (a cheap, deterministic subsample that keeps point order)."""

@@ -76,11 +76,18 @@ class SphericalPolicyConfig(PolicyConfig):
             copies of the batch, so a step sees that many denoising targets per observation
             for the cost of a wider U-Net batch (on a CPU the small layers cost per call more
             than per sample: 2 draws cost ~1.2x a step of 1 at the `cpu` sizes, batch 16).
+        random_input_points: in training (``policy.train()``) the ``encoder_points`` are a
+            random subset of the latest cloud instead (all its points in a random order when
+            it has no more), a new draw per sample and step, so the encoder never sees one
+            fixed point set per frame (as EquAct's field of that name); evaluation and fitting
+            keep the evenly spaced ones. The draw ignores the coordinates: the symmetry stays
+            exact.
         encoder_gripper_axes: the gripper's x / y axes as l = 1 inputs of every point of the
-            encoder (True), or only in the condition's proprio (False, as EquiBot's default
-            ``encoder_context=False``): without them the scene's encoding does not depend on
-            the gripper's orientation, and a scene turned about the gripper (a fixture at
-            another azimuth) is encoded as the turned encoding, exactly.
+            encoder (True), or only in the condition's proprio (False): without them the
+            scene's encoding does not depend on the gripper's orientation, and a scene turned
+            about the vertical through the gripper (a fixture at another azimuth) is encoded
+            as the turned encoding, exactly. On `open_drawer` False scored lower (52 against
+            65%, docs/e3flow.md), so True stays.
     """
 
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
@@ -99,6 +106,7 @@ class SphericalPolicyConfig(PolicyConfig):
     time_embed_dim: int = 128
     position_margin: float = 1.0
     noise_draws: int = 1
+    random_input_points: bool = False
     encoder_gripper_axes: bool = True
 
     def __post_init__(self) -> None:
@@ -109,8 +117,9 @@ class SphericalPolicyConfig(PolicyConfig):
         self.unet_widths = tuple(self.unet_widths)
         for f in ("lmax", "cond_channels", "knn_k", "heads", "n_rbf", "kernel_size", "noise_draws"):
             _pos_int(who, f, getattr(self, f))
-        if not isinstance(self.encoder_gripper_axes, bool):
-            raise ValueError(f"{who}.{self.encoder_gripper_axes=} must be a bool")
+        for f in ("random_input_points", "encoder_gripper_axes"):
+            if not isinstance(getattr(self, f), bool):
+                raise ValueError(f"{who}.{f}={getattr(self, f)!r} must be a bool")
         _pos_ints(who, "encoder_samples", self.encoder_samples)
         _pos_ints(who, "encoder_channels", self.encoder_channels, 2)
         _pos_ints(who, "unet_widths", self.unet_widths)

@@ -36,7 +36,14 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ...geometry import rotation_6d_to_matrix
-from ...nn import EquivariantLinear, FeatureEnhancement, evenly_spaced
+from ...nn import (
+    EquivariantLinear,
+    FeatureEnhancement,
+    evenly_spaced,
+    evenly_spaced_indices,
+    gather_points,
+    random_subset_indices,
+)
 from ..base import Policy, register_policy
 from ..components import (
     DiffusionSampler,
@@ -282,7 +289,8 @@ class SphericalPolicy(Policy):
             raise ValueError(
                 f"observation 'agent_pos' must be (b, t, 13); got {tuple(agent.shape)}"
             )
-        latest = self._subsample(pc[:, -1, :, :3])  # (b, m, 3) in the caller's dtype
+        idx = self._input_indices(pc.shape[0], pc.shape[2], pc.device)  # (b, m)
+        latest = gather_points(pc[:, -1, :, :3], idx)  # (b, m, 3) in the caller's dtype
         self._check_n_points(latest.shape[1])
         _, spread = check_point_cloud(latest, 0, name="point_cloud")  # float64
         out: dict[str, Tensor | None] = {
@@ -312,7 +320,7 @@ class SphericalPolicy(Policy):
                     f"observation 'point_rgb' must be (b, t, n, 3) like point_cloud's "
                     f"{tuple(pc.shape[:3])}; got {tuple(rgb.shape)}"
                 )
-            out["rgb"] = self._subsample(rgb[:, -1])
+            out["rgb"] = gather_points(rgb[:, -1], idx)
         if self.observes_image:
             images = self._get(obs, "wrist_rgb", b)
             self.image_encoder.check(images)  # shape, dtype, range: named 'wrist_rgb'
@@ -330,6 +338,16 @@ class SphericalPolicy(Policy):
     def _subsample(self, x: Tensor) -> Tensor:
         """(..., n, d) -> (..., m, d) at evenly spaced indices when n > encoder_points."""
         return evenly_spaced(x, self.config.encoder_points)
+
+    def _input_indices(self, b: int, n: int, device: torch.device) -> Tensor:
+        """Indices (b, m) of the latest cloud the encoder reads: ``encoder_points`` evenly
+        spaced ones (all when 0 or n <= encoder_points), or in training with
+        ``random_input_points`` a random subset of as many, drawn per sample."""
+        c = self.config
+        m = min(c.encoder_points, n) if c.encoder_points else n
+        if self.training and c.random_input_points:
+            return random_subset_indices(b, n, m, device=device)
+        return evenly_spaced_indices(n, m, device=device).expand(b, m)
 
     # ---------------------------------------------------------------- conditioning
     def condition(

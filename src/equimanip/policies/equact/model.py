@@ -37,7 +37,13 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ...geometry import rotation_6d_to_matrix
-from ...nn import evenly_spaced, evenly_spaced_indices, farthest_point_sampling, gather_points
+from ...nn import (
+    evenly_spaced,
+    evenly_spaced_indices,
+    farthest_point_sampling,
+    gather_points,
+    random_subset_indices,
+)
 from ..base import Policy, register_policy
 from ..components.language import build_language
 from ..equibot.encoder import check_finite, check_point_cloud
@@ -271,7 +277,7 @@ class EquActPolicy(Policy):
         c, (b, n) = self.config, pc.shape[:2]
         m = min(c.input_points, n) if c.input_points else n
         if self.training and c.random_input_points:
-            return torch.rand(b, n, device=pc.device).argsort(dim=1)[:, :m]
+            return random_subset_indices(b, n, m, device=pc.device)
         return evenly_spaced_indices(n, m, device=pc.device).expand(b, m)
 
     def _check_fitted(self) -> None:
