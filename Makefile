@@ -133,6 +133,10 @@ repro-dp: $(RUNS)/$(DP_TASK)_10_wrist.zarr
 # instruction features (the optional `language` extra), 60 minutes, 50 episodes per task and setting
 MINUTES_EQUACT ?= 60
 EQUACT_EPISODES ?= 50
+# extra EquAct flags and the run's folder under runs/, e.g. EQUACT_FLAGS='--set colour_queries=2'
+# EQUACT_RUN=equact_colour (the README's second mean row)
+EQUACT_FLAGS ?=
+EQUACT_RUN ?= equact_multi6
 ALL_TASKS := pick_place stack_blocks peg_insert press_button open_drawer slope_store
 $(RUNS)/multi6_10_rgb.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.py src/equimanip/data/collect.py
 	rm -rf $@
@@ -144,8 +148,8 @@ $(RUNS)/multi6_10_rgb.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/e
 repro-equact: $(RUNS)/multi6_10_rgb.zarr
 	$(BIN)/pip install --quiet -e '.[language]'
 	OMP_NUM_THREADS=1 $(EQ) train --policy equact --preset cpu --batch-size 8 --lr 5e-4 --warmup 200 \
-	  --no-progress --data $< --out $(RUNS)/equact_multi6 --minutes $(MINUTES_EQUACT)
+	  $(EQUACT_FLAGS) --no-progress --data $< --out $(RUNS)/$(EQUACT_RUN) --minutes $(MINUTES_EQUACT)
 	for task in $(ALL_TASKS); do \
-	  $(EQ) eval --run $(RUNS)/equact_multi6 --task $$task --settings canonical,se3,sim3 \
+	  $(EQ) eval --run $(RUNS)/$(EQUACT_RUN) --task $$task --settings canonical,se3,sim3 \
 	    --episodes $(EQUACT_EPISODES) --workers 2 --no-progress || exit 1; \
 	done

@@ -49,7 +49,8 @@ class SphericalPolicyConfig(PolicyConfig):
             "wrist_rgb" (the wrist image, type-0 only through FEM).
         lmax: SH degree of the encoder's and the U-Net's features (types 0..lmax; paper 2).
         encoder_points: points of the latest cloud encoded, taken at evenly spaced indices
-            (a choice independent of the coordinates: the symmetry stays exact); 0 = all.
+            (a choice independent of the coordinates: the symmetry stays exact; a random
+            subset in training with ``random_input_points``); 0 = all.
         encoder_samples: points kept by farthest-point sampling at each level (each level
             max-pools and attends from the previous level's points to its samples); the last
             level then pools to ONE node at the gripper, the condition.
