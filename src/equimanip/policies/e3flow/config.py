@@ -82,7 +82,8 @@ class SphericalPolicyConfig(PolicyConfig):
             it has no more), a new draw per sample and step, so the encoder never sees one
             fixed point set per frame (as EquAct's field of that name); evaluation and fitting
             keep the evenly spaced ones. The draw ignores the coordinates: the symmetry stays
-            exact.
+            exact. 128 of 256 points scored lower on `open_drawer` (40 against 65%) and no
+            higher on `pick_place` (75%; docs/e3flow.md), so it is off by default.
         encoder_gripper_axes: the gripper's x / y axes as l = 1 inputs of every point of the
             encoder (True), or only in the condition's proprio (False): without them the
             scene's encoding does not depend on the gripper's orientation, and a scene turned
