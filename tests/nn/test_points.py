@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from equimanip.geometry import SE3
-from equimanip.nn._points import farthest_point_sampling, gather_points, knn
+from equimanip.nn._points import farthest_point_sampling, gather_points, knn, subset_indices
 
 
 def _brute_fps(xyz: torch.Tensor, m: int, first: int) -> list[int]:
@@ -118,3 +118,15 @@ def test_bad_inputs_raise():
         knn(torch.randn(2, 4, 3), xyz, 2)
     with pytest.raises(ValueError, match="start"):
         farthest_point_sampling(xyz, 2, start="last")
+
+
+def test_subset_indices_evenly_spaced_or_random_per_sample():
+    fixed = subset_indices(3, 10, 4)
+    assert fixed.tolist() == [[0, 3, 6, 9]] * 3
+    assert subset_indices(2, 5, 0).tolist() == [list(range(5))] * 2  # 0: all
+    assert subset_indices(2, 5, 8).shape == (2, 5)  # never more than n
+    torch.manual_seed(0)
+    drawn = subset_indices(3, 10, 4, random=True)
+    assert drawn.shape == (3, 4) and int(drawn.max()) < 10
+    assert all(len(set(row)) == 4 for row in drawn.tolist())  # distinct within a sample
+    assert len({tuple(row) for row in drawn.tolist()}) == 3  # its own draw per sample

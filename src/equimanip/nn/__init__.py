@@ -23,7 +23,7 @@ from ._points import (
     fps_tie_rtol,
     gather_points,
     knn,
-    random_subset_indices,
+    subset_indices,
 )
 from ._pool import SHMaxPool, SHUpsample
 from ._so2_conv import EdgeFrame, SO2Convolution, edge_frame, edge_rotation
@@ -74,12 +74,12 @@ __all__ = [
     "edge_rotation",
     "evenly_spaced",
     "evenly_spaced_indices",
-    "random_subset_indices",
     "farthest_point_sampling",
     "fps_tie_rtol",
     "gather_points",
     "iFiLM",
     "knn",
     "s2_activation_equivariance_error",
+    "subset_indices",
     "vn_dot",
 ]

@@ -165,10 +165,17 @@ def evenly_spaced_indices(n: int, m: int, device: torch.device | None = None) ->
     return torch.linspace(0, n - 1, m, device=device).round().long()
 
 
-def random_subset_indices(b: int, n: int, m: int, device: torch.device | None = None) -> Tensor:
-    """(b, m) int64: for each of b samples its own m distinct indices into n in a random order
-    (a training augmentation that ignores the coordinates, so a symmetry stays exact)."""
-    return torch.rand(b, n, device=device).argsort(dim=1)[:, : min(m, n)]
+def subset_indices(
+    b: int, n: int, m: int, *, random: bool = False, device: torch.device | None = None
+) -> Tensor:
+    """(b, m') int64, m' = min(m, n) (all n when m is 0): the points of each of b clouds of n
+    a network reads. ``random=False``: m' evenly spaced indices, the same for every sample;
+    ``random=True``: each sample its own m' distinct indices in a random order (a training
+    augmentation). Neither looks at the coordinates, so a symmetry stays exact."""
+    k = min(m, n) if m else n
+    if random:
+        return torch.rand(b, n, device=device).argsort(dim=1)[:, :k]
+    return evenly_spaced_indices(n, k, device=device).expand(b, k)
 
 
 def evenly_spaced(x: Tensor, m: int | None) -> Tensor:

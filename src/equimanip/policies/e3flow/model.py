@@ -40,9 +40,8 @@ from ...nn import (
     EquivariantLinear,
     FeatureEnhancement,
     evenly_spaced,
-    evenly_spaced_indices,
     gather_points,
-    random_subset_indices,
+    subset_indices,
 )
 from ..base import Policy, register_policy
 from ..components import (
@@ -343,11 +342,8 @@ class SphericalPolicy(Policy):
         """Indices (b, m) of the latest cloud the encoder reads: ``encoder_points`` evenly
         spaced ones (all when 0 or n <= encoder_points), or in training with
         ``random_input_points`` a random subset of as many, drawn per sample."""
-        c = self.config
-        m = min(c.encoder_points, n) if c.encoder_points else n
-        if self.training and c.random_input_points:
-            return random_subset_indices(b, n, m, device=device)
-        return evenly_spaced_indices(n, m, device=device).expand(b, m)
+        random = self.training and self.config.random_input_points
+        return subset_indices(b, n, self.config.encoder_points, random=random, device=device)
 
     # ---------------------------------------------------------------- conditioning
     def condition(

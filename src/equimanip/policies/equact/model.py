@@ -39,10 +39,9 @@ from torch import Tensor
 from ...geometry import rotation_6d_to_matrix
 from ...nn import (
     evenly_spaced,
-    evenly_spaced_indices,
     farthest_point_sampling,
     gather_points,
-    random_subset_indices,
+    subset_indices,
 )
 from ..base import Policy, register_policy
 from ..components.language import build_language
@@ -275,10 +274,8 @@ class EquActPolicy(Policy):
         spaced ones (all when 0 or n <= input_points), or in training with
         ``random_input_points`` a random subset of as many, drawn per sample."""
         c, (b, n) = self.config, pc.shape[:2]
-        m = min(c.input_points, n) if c.input_points else n
-        if self.training and c.random_input_points:
-            return random_subset_indices(b, n, m, device=pc.device)
-        return evenly_spaced_indices(n, m, device=pc.device).expand(b, m)
+        random = self.training and c.random_input_points
+        return subset_indices(b, n, c.input_points, random=random, device=pc.device)
 
     def _check_fitted(self) -> None:
         if torch.compiler.is_compiling():
