@@ -437,13 +437,24 @@ class _Block(nn.Module):
 
 class LanguageConditioner(nn.Module):
     """Tokens (b, L, token_dim) + mask (b, L) -> the condition (b, out_dim) of every iFiLM:
-    a linear projection, a learned readout token prepended, ``layers`` transformer blocks, the
-    readout's output through LayerNorm + Linear (EquAct's "CLIP + Transformer" stage)."""
+    a linear projection plus a learned position embedding, a learned readout token prepended,
+    ``layers`` transformer blocks, the readout's output through LayerNorm + Linear (EquAct's
+    "CLIP + Transformer" stage).
+
+    The position embedding is what lets the readout tell "stack the red block on the blue
+    block" from "... the blue block on the red block": attention alone is blind to token
+    order, and MiniLM's contextual features carry too little of it (without the embedding, a
+    trained model gave the two near-equal conditions). A checkpoint saved before it existed
+    loads with the embedding's initial zeros, which is that older, order-blind network."""
 
     def __init__(self, token_dim: int, cfg: LanguageConfig) -> None:
         super().__init__()
         self.token_dim = int(token_dim)
+        self.max_tokens = cfg.max_tokens
         self.inp = nn.Linear(token_dim, cfg.dim)
+        # zeros: the network starts as the order-blind one (and draws nothing from the RNG);
+        # the gradient differs per position, so training sets it apart
+        self.position = nn.Parameter(torch.zeros(cfg.max_tokens, cfg.dim))
         self.readout = nn.Parameter(torch.randn(1, 1, cfg.dim) / math.sqrt(cfg.dim))
         self.blocks = nn.ModuleList(_Block(cfg.dim, cfg.heads) for _ in range(cfg.layers))
         self.out = nn.Sequential(nn.LayerNorm(cfg.dim), nn.Linear(cfg.dim, cfg.out_dim))
@@ -455,8 +466,21 @@ class LanguageConditioner(nn.Module):
                 f"LanguageConditioner: tokens must be (b, L, {self.token_dim}) with mask "
                 f"(b, L); got {tuple(tokens.shape)} and {tuple(mask.shape)}"
             )
-        x = torch.cat([self.readout.expand(b, 1, -1), self.inp(tokens)], dim=1)  # (b, 1+L, dim)
+        if L > self.max_tokens:
+            raise ValueError(
+                f"LanguageConditioner: {L} tokens exceed LanguageConfig.max_tokens="
+                f"{self.max_tokens}"
+            )
+        x = self.inp(tokens) + self.position[:L]  # (b, L, dim)
+        x = torch.cat([self.readout.expand(b, 1, -1), x], dim=1)  # (b, 1 + L, dim)
         keep = torch.cat([mask.new_ones(b, 1), mask.bool()], dim=1)  # the readout always attends
         for blk in self.blocks:
             x = blk(x, keep)
         return self.out(x[:, 0])  # (b, out_dim)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # a checkpoint from before the position embedding: zeros reproduce it exactly
+        key = prefix + "position"
+        if key not in state_dict and prefix + "inp.weight" in state_dict:
+            state_dict[key] = torch.zeros_like(self.position)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
