@@ -110,6 +110,7 @@ def _network_check(pol, name, dtypes=(torch.float64,), **kw):
         ("e3flow", "sim3", {}),
         ("e3flow", "sim3", {"obs_keys": ("point_cloud", "agent_pos", "point_rgb", "wrist_rgb")}),
         ("e3flow", "sim3", {"encoder_gripper_axes": False}),
+        ("e3flow", "sim3", {"encoder_keypoints": 3}),
         ("sdp", "se3", {}),
         ("sdp", "sim3", {}),
     ],
@@ -170,6 +171,42 @@ def test_encoder_condition_rotates_and_its_check_fails_on_a_world_axis_input():
             group="so3",
             n_elements=2,
         )
+
+
+def test_encoder_keypoints_rotate_with_the_scene_and_reach_the_condition():
+    """With K attention keypoints the condition still rotates by the Wigner-D of R; the
+    keypoints are convex combinations of the level-1 samples, and they change the condition
+    (zeroing their mix gives another one)."""
+    torch.manual_seed(0)
+    kw = dict(lmax=2, channels=(4, 8), samples=(8,), out_channels=8, k=4, heads=2, n_rbf=8)
+    enc = SHPointEncoder(**kw, r_max=0.3, context_scalars=1, keypoints=3).double()
+    gen = torch.Generator().manual_seed(1)
+    p = torch.randn(B, N, 3, generator=gen, dtype=torch.float64) * 0.3
+    s = torch.rand(B, 1, generator=gen, dtype=torch.float64)
+    rot = Custom(lambda g, x: x @ g.rotation.to(x.dtype).T)
+
+    def f(points, scalars):
+        return enc.to(points.dtype)(points, None, None, scalars)
+
+    assert_equivariant(f, (p, s), (rot, Invariant()), SH(2), group="so3", n_elements=6)
+    seen = {}
+    keypoints = enc._keypoints
+
+    def spy(xyz, x):
+        seen["samples"], seen["keypoints"] = xyz, keypoints(xyz, x)
+        return seen["keypoints"]
+
+    enc._keypoints = spy
+    with_kp = f(p, s)
+    kp, dst = seen["keypoints"], seen["samples"]  # (b, 3, 3), (b, 8, 3)
+    assert kp.shape == (B, 3, 3) and dst.shape == (B, 8, 3)
+    lo, hi = dst.min(dim=1, keepdim=True).values, dst.max(dim=1, keepdim=True).values
+    assert bool(((kp >= lo - 1e-12) & (kp <= hi + 1e-12)).all())  # inside the samples' box
+    with torch.no_grad():
+        enc.keypoint_mix.weight.zero_()
+    assert (f(p, s) - with_kp).abs().max() > 1e-6
+    with pytest.raises(ValueError, match="encoder_keypoints=-1"):
+        E3FlowConfig.tiny(encoder_keypoints=-1)
 
 
 @pytest.mark.parametrize("name", ["e3flow", "sdp"])
@@ -254,6 +291,7 @@ def test_unet_is_so3_equivariant_and_needs_its_condition():
 SAMPLERS = [
     ("e3flow", {}),  # 10 Euler steps
     ("e3flow", {"flow": FlowConfig(integrator="midpoint", num_inference_steps=4)}),
+    ("e3flow", {"encoder_keypoints": 2}),
     ("sdp", {"scheduler": SchedulerConfig(kind="ddpm", num_inference_steps=10)}),
     ("sdp", {"scheduler": SchedulerConfig(kind="ddim", num_inference_steps=4)}),
 ]

@@ -90,6 +90,11 @@ class SphericalPolicyConfig(PolicyConfig):
             about the vertical through the gripper (a fixture at another azimuth) is encoded
             as the turned encoding, exactly. On `open_drawer` False scored lower (52 against
             65%, docs/e3flow.md), so True stays.
+        encoder_keypoints: K attention keypoints added to the condition (0: none, the
+            paper): softmax-weighted means of the first level's sample positions, weights
+            from their invariant features, as EquiBot's encoder has (``encoder_keypoints``
+            there); each is an l = 1 vector that can single out a small part more finely
+            than the one pooled gripper node.
     """
 
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
@@ -110,6 +115,7 @@ class SphericalPolicyConfig(PolicyConfig):
     noise_draws: int = 1
     random_input_points: bool = False
     encoder_gripper_axes: bool = True
+    encoder_keypoints: int = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -132,6 +138,9 @@ class SphericalPolicyConfig(PolicyConfig):
             )
         if list(self.encoder_samples) != sorted(self.encoder_samples, reverse=True):
             raise ValueError(f"{who}.{self.encoder_samples=} must not increase")
+        k = self.encoder_keypoints
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+            raise ValueError(f"{who}.{self.encoder_keypoints=} must be an int >= 0 (0 = none)")
         p = self.encoder_points
         if isinstance(p, bool) or not isinstance(p, int) or p < 0:
             raise ValueError(f"{who}.{self.encoder_points=} must be an int >= 0 (0 = all)")

@@ -11,6 +11,11 @@
              GraphAttentionBlock (previous points -> samples, kNN k) -> (b, s_i, M, c_i)
       gripper node (the origin): SHMaxPool over all s_L points + GraphAttentionBlock
              -> (b, 1, M, c_out) -> the condition (b, M, c_out)
+      keypoints (optional, K > 0; as EquiBot's encoder has): K softmax-weighted means of the
+             level-1 samples' positions, weights from their l = 0 features (invariant), so
+             each is an l = 1 vector that can single out a small part (a drawer's handle)
+             more finely than one pooled node; EquivariantLinear(pack_sh(keypoints, |.|))
+             is added to the condition
 
 Coordinates stay in their own dtype (float64 from the policy's centring) for FPS, kNN and edge
 vectors; only edge vectors and features are cast to the network's dtype. Every map depends on
@@ -74,6 +79,7 @@ class SHPointEncoder(nn.Module):
         point_features: invariant scalars per point (e.g. its colour); 0: a constant.
         context_vectors, context_scalars: vectors / scalars every point sees (the gripper's
             axes and gravity, its finger opening).
+        keypoints: K attention keypoints of level 1 added to the condition (0: none).
     """
 
     def __init__(
@@ -91,6 +97,7 @@ class SHPointEncoder(nn.Module):
         point_features: int = 0,
         context_vectors: int = 0,
         context_scalars: int = 0,
+        keypoints: int = 0,
     ) -> None:
         super().__init__()
         if len(channels) != len(samples) + 1:
@@ -119,11 +126,15 @@ class SHPointEncoder(nn.Module):
             for i in range(len(samples) + 1)
         )
         self.out_channels = out_channels
+        self.keypoints = keypoints
+        if keypoints:
+            self.keypoint_logits = nn.Linear(channels[1], keypoints)
+            self.keypoint_mix = EquivariantLinear(lmax, keypoints, out_channels)
 
     def extra_repr(self) -> str:
         return (
             f"lmax={self.lmax}, channels={self.channels}, samples={self.samples}, k={self.k}, "
-            f"point_features={self.point_features}"
+            f"point_features={self.point_features}, keypoints={self.keypoints}"
         )
 
     def forward(
@@ -149,6 +160,7 @@ class SHPointEncoder(nn.Module):
             vec.append(vectors.to(dtype)[:, None].expand(b, n, self.context_vectors, 3))
         x = self.embed(pack_sh(torch.cat(vec, dim=-2), torch.cat(inv, dim=-1), self.lmax))
         xyz = points
+        keypoints = None
         for i, (pool, block) in enumerate(zip(self.pools, self.blocks)):
             if i < len(self.samples):  # FPS: the choice depends on distances only
                 dst = gather_points(xyz, farthest_point_sampling(xyz, self.samples[i]))
@@ -157,7 +169,20 @@ class SHPointEncoder(nn.Module):
             idx, _ = knn(dst, xyz, block.k)  # (b, q, k) on coordinate differences
             x = block(xyz, x, dst, pool(xyz, x, dst, idx), idx)  # (b, q, M, c_i)
             xyz = dst
-        return x[:, 0]  # (b, M, out_channels) at the gripper
+            if i == 0 and self.keypoints:
+                keypoints = self._keypoints(xyz, x)
+        cond = x[:, 0]  # (b, M, out_channels) at the gripper
+        if keypoints is not None:
+            norms = keypoints.norm(dim=-1)  # (b, K)
+            cond = cond + self.keypoint_mix(pack_sh(keypoints, norms, self.lmax))
+        return cond
+
+    def _keypoints(self, xyz: Tensor, x: Tensor) -> Tensor:
+        """Level-1 samples (b, s, 3) and features (b, s, M, c) -> K keypoints (b, K, 3): the
+        softmax over the samples of invariant logits (their l = 0 rows) weights their
+        positions (relative to the gripper: the weighted mean moves with the scene)."""
+        weights = self.keypoint_logits(x[:, :, 0]).softmax(dim=1)  # (b, s, K)
+        return torch.einsum("bsk,bsd->bkd", weights, xyz.to(weights.dtype))
 
     def _check(self, points, features, vectors, scalars) -> None:
         if not isinstance(points, Tensor) or points.ndim != 3 or points.shape[-1] != 3:

@@ -124,6 +124,7 @@ class SphericalPolicy(Policy):
             # gripper x, y axes (unless encoder_gripper_axes=False) and gravity
             context_vectors=2 * int(c.encoder_gripper_axes) + int(self.observes_gravity),
             context_scalars=1,  # finger opening
+            keypoints=c.encoder_keypoints,
         )
         # reference size of the scene (mean cloud spread at fit; NaN until fitted), saved
         self.register_buffer("ref_size", torch.tensor(float("nan"), dtype=torch.float64))
