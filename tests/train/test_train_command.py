@@ -27,6 +27,27 @@ def test_build_policy_config_overrides():
         Args(policy="dp3", data="x", out="y", preset="huge")
 
 
+def test_every_set_flag_on_the_command_line_is_kept():
+    """`--set a --set b` and `--set a b` both give a and b: a repeated flag once kept only the
+    last one (an SDP run meant as DDIM 10 trained with the DDPM scheduler, a dp run meant
+    to see the wrist camera saw the gripper state only)."""
+    import tyro
+
+    argv = ["--policy", "sdp", "--data", "x", "--out", "y", "--steps", "1"]
+    sets = ["--set", 'scheduler.kind="ddim"', "--set", "scheduler.num_inference_steps=4"]
+    args = tyro.cli(Args, args=argv + sets + ["--set", "horizon=8", "n_action_steps=4"])
+    assert args.set == (
+        'scheduler.kind="ddim"',
+        "scheduler.num_inference_steps=4",
+        "horizon=8",
+        "n_action_steps=4",
+    )
+    cfg = build_policy_config("sdp", "tiny", args.set)
+    assert (cfg.scheduler.kind, cfg.scheduler.num_inference_steps) == ("ddim", 4)
+    assert (cfg.horizon, cfg.n_action_steps) == (8, 4)
+    assert tyro.cli(Args, args=argv).set == ()
+
+
 # a dp3 small enough to train a few steps in a test
 _TINY_DP3 = dict(
     policy="dp3",

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import tyro
 
 from equimanip.data import ReplayStore
 from equimanip.policies import (
@@ -67,7 +68,9 @@ class Args:
     minutes: float | None = None
     batch_size: int = 64
     preset: str = "default"
-    set: tuple[str, ...] = ()
+    # every --set adds to the list (--set a=1 --set b=2, or --set a=1 b=2): a plain tuple
+    # field would keep only the last --set, silently (tyro's default for a repeated flag)
+    set: tyro.conf.UseAppendAction[tuple[tuple[str, ...], ...]] = ()
     resume: bool = False
     device: str = "auto"
     seed: int = 0
@@ -93,6 +96,10 @@ class Args:
         self.data, self.out = Path(self.data), Path(self.out)
         if self.preset not in PRESETS:
             raise ValueError(f"preset={self.preset!r} must be one of {PRESETS}")
+        # flat: the command line gives one tuple per --set, callers may pass strings
+        self.set = tuple(
+            v for item in self.set for v in ((item,) if isinstance(item, str) else item)
+        )
         for item in self.set:
             if "=" not in item:
                 raise ValueError(f"set: {item!r} must be key=value")
@@ -332,6 +339,4 @@ def main(args: Args) -> int:
 
 
 if __name__ == "__main__":
-    import tyro
-
     raise SystemExit(main(tyro.cli(Args)))
