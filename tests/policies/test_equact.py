@@ -14,6 +14,7 @@ from equimanip.data.synthetic import make_synthetic_episodes
 from equimanip.geometry import geodesic_angle, random_rotation_matrix, rotation_6d_to_matrix
 from equimanip.policies import KeyframeController, load_policy, make_policy, save_policy
 from equimanip.policies.equact import EquActConfig, RotationField, crop_and_sample
+from equimanip.policies.equact.colour_swaps import ColourSwaps, closed_vocabulary, swap_words
 from equimanip.policies.equact.fields import grid_cell_angle
 from equimanip.policies.equivariance import policy_equivariance_error, transform_obs
 from equimanip.reps import healpix_so3_grid, wigner_D_blocks, wigner_D_flat
@@ -459,3 +460,67 @@ def test_config_invariants():
     assert paper.levels == (2051, 512, 128, 32) and paper.rot_grid_size == 36_864
     assert (paper.lmax, paper.mmax, paper.knn_k, paper.rot_lmax, paper.rot_mmax) == (3, 2, 16, 4, 3)
     assert cpu.language.encoder in ("minilm", "learned")  # "auto" resolved when built
+
+
+# ------------------------------------------------------------------ colour swaps
+def test_colour_swaps_permute_words_and_points_together():
+    """One permutation per sample maps the instruction's colour words and the points of those
+    colours alike; other points keep their colour; the vocabulary is closed under the swaps."""
+    palette = {
+        "red": (0.85, 0.15, 0.15, 1.0),
+        "blue": (0.15, 0.3, 0.85, 1.0),
+        "green": (0.15, 0.7, 0.2, 1.0),
+    }
+    swaps = ColourSwaps(palette)
+    assert swap_words("stack the red block on the blue block", (1, 0, 2), swaps.words) == (
+        "stack the blue block on the red block"
+    )
+    assert swap_words("reddish redblue", (1, 0, 2), swaps.words) == "reddish redblue"  # whole words
+    vocab = closed_vocabulary(
+        ["stack the red block on the blue block", "open the drawer"], swaps.words
+    )
+    assert len(vocab) == 7 and vocab == tuple(sorted(vocab))  # 6 ordered pairs + the drawer
+    start = vocab.index("stack the red block on the blue block")
+    rgb = torch.tensor(
+        [palette["red"][:3], palette["blue"][:3], (0.5, 0.5, 0.5)], dtype=torch.float32
+    )
+    rgb = rgb[None, None].expand(64, 1, 3, 3).clone()  # (b, t, n, 3): red, blue, grey points
+    ids, out = swaps(
+        torch.full((64,), start), rgb, vocab, generator=torch.Generator().manual_seed(0)
+    )
+    assert len(set(ids.tolist())) == 6  # 64 draws reach every ordered pair
+    for i, new in zip(ids.tolist(), out[:, 0]):
+        top, bottom = vocab[i].split()[2], vocab[i].split()[6]
+        torch.testing.assert_close(new[0], torch.tensor(palette[top][:3]))  # red points -> top
+        torch.testing.assert_close(new[1], torch.tensor(palette[bottom][:3]))
+        torch.testing.assert_close(new[2], torch.tensor([0.5, 0.5, 0.5]))
+    with pytest.raises(ValueError, match="which the language table does not hold"):
+        swaps.table(["stack the red block on the blue block"])
+
+
+def test_colour_swaps_apply_in_training_only():
+    """compute_loss in train mode swaps (the batch the network sees has other ids), in eval
+    mode not; make_dataset's vocabulary is closed; the config needs point_rgb."""
+    instructions = ("lift the red box", "pick up the blue box")
+    store = _store(instructions=instructions)
+    policy = make_policy(EquActConfig.tiny(obs_keys=KEYS, colour_swaps=True))
+    ds = policy.make_dataset(store)
+    policy.fit_normalizer(ds)
+    n_colours = len(policy.colour_swaps.words)
+    assert len(ds.vocabulary) == 2 * n_colours  # each instruction with every colour word
+    batch = ds.get_batch(list(range(8)))
+    seen = []
+    encode = policy.encode
+
+    def spy(b):
+        seen.append(b["obs/instruction_id"].clone())
+        return encode(b)
+
+    policy.encode = spy
+    torch.manual_seed(0)
+    policy.train().compute_loss(batch)
+    policy.eval().compute_loss(batch)
+    assert not torch.equal(seen[0], batch["obs/instruction_id"])
+    assert torch.equal(seen[1], batch["obs/instruction_id"])
+    with pytest.raises(ValueError, match="colour_swaps=True needs 'point_rgb'"):
+        EquActConfig.tiny(obs_keys=("point_cloud", "agent_pos"), colour_swaps=True)

@@ -8,11 +8,13 @@ transformed and scaled, `tasks.py` for the tasks, `verify.py` for the symmetry a
 from __future__ import annotations
 
 from ..geometry import Sim3
+from ._scene import COLORS
 from .base import OBS_MODES, SETTINGS, EquiManipEnv, sample_transform
 from .expert import Waypoint, WaypointExpert
 from .tasks import TASKS, Task
 
 __all__ = [
+    "COLORS",
     "EquiManipEnv",
     "OBS_MODES",
     "SETTINGS",

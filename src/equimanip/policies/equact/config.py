@@ -92,6 +92,15 @@ class EquActConfig(PolicyConfig):
             gets K more l = 0 inputs exp(-|rgb - q_k|^2 / 2 w_k^2), so that "the red block"
             can mark the red points before the first layer instead of through the iFiLM
             modulations alone; invariant, like the colours and the instruction. 0: none.
+        colour_swaps: in training (``policy.train()``), each sample's colour words and the
+            cloud's points of those colours are permuted together (one random permutation of
+            the benchmark's palette, ``equimanip.envs.COLORS``, per sample and step): "stack
+            the red block on the blue block" with red and blue points becomes "... the green
+            block on the yellow block" with green and yellow points, the same geometry and
+            keyframe. Ten demonstrations per task show each scene with one instruction, which
+            a network can memorise by its geometry; under swaps only the words tell the
+            blocks apart. The dataset's vocabulary is closed under the swaps
+            (``make_dataset``). Needs "point_rgb"; beyond the paper.
         max_keyframes: keyframe budget per episode of the controller.
     """
 
@@ -134,6 +143,7 @@ class EquActConfig(PolicyConfig):
     grid_frame: str = "gripper"
     language: LanguageConfig = field(default_factory=LanguageConfig)
     colour_queries: int = 0
+    colour_swaps: bool = False
     max_keyframes: int = 12
 
     def __post_init__(self) -> None:
@@ -171,6 +181,12 @@ class EquActConfig(PolicyConfig):
         if self.input_points and self.input_points < self.n_points:
             raise ValueError(
                 f"EquActConfig: {self.input_points=} must be 0 (all) or >= {self.n_points=}"
+            )
+        if not isinstance(self.colour_swaps, bool):
+            raise ValueError(f"EquActConfig.{self.colour_swaps=} must be a bool")
+        if self.colour_swaps and "point_rgb" not in self.obs_keys:
+            raise ValueError(
+                f"EquActConfig: {self.colour_swaps=} needs 'point_rgb' in {self.obs_keys=}"
             )
         if self.colour_queries and "point_rgb" not in self.obs_keys:
             raise ValueError(

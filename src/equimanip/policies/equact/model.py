@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ...envs import COLORS
 from ...geometry import rotation_6d_to_matrix
 from ...nn import (
     evenly_spaced,
@@ -47,6 +48,7 @@ from ..base import Policy, register_policy
 from ..components.language import build_language
 from ..equibot.encoder import check_finite, check_point_cloud
 from ..keyframe_controller import KeyframeController
+from .colour_swaps import ColourSwaps, closed_vocabulary
 from .config import EquActConfig
 from .embed import Scene, SceneEmbedding
 from .eptu import EPTU
@@ -84,6 +86,7 @@ class EquActPolicy(Policy):
         # the instruction's colours and widths (beyond the paper; see EquActConfig)
         k = c.colour_queries
         self.colour_query = torch.nn.Linear(d, 4 * k) if k else None
+        self.colour_swaps = ColourSwaps(COLORS) if c.colour_swaps else None
         self.eptu = EPTU(
             c_in=self.embedding.c_in + k,
             lmax=c.lmax,
@@ -176,8 +179,11 @@ class EquActPolicy(Policy):
         """A :class:`~equimanip.data.KeyframeDataset`; once fitted, its ids index this policy's
         vocabulary (an episode with an instruction the policy does not know is named)."""
         from equimanip.data import KeyframeDataset
+        from equimanip.data.dataset import instruction_vocabulary
 
         vocab = self.language_table.vocabulary if self.language_table.fitted else None
+        if vocab is None and self.colour_swaps is not None:  # ids for every swapped instruction
+            vocab = closed_vocabulary(instruction_vocabulary(store), self.colour_swaps.words)
         return KeyframeDataset(
             store,
             obs_keys=self.config.obs_keys,
@@ -255,6 +261,21 @@ class EquActPolicy(Policy):
                 )
             out["rgb"] = gather_points(rgb, idx)
         return out
+
+    def _swap_colours(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """The batch with each sample's colour words and colour points permuted together
+        (EquActConfig.colour_swaps); needs ``obs/instruction_id`` and ``obs/point_rgb``."""
+        for key in ("obs/instruction_id", "obs/point_rgb"):
+            if key not in batch:
+                raise ValueError(
+                    f"colour_swaps: the training batch needs {key!r}; got {sorted(batch)}"
+                )
+        ids, rgb = self.colour_swaps(
+            torch.as_tensor(batch["obs/instruction_id"]).reshape(-1),
+            batch["obs/point_rgb"],
+            self.language_table.vocabulary,
+        )
+        return {**batch, "obs/instruction_id": ids, "obs/point_rgb": rgb}
 
     def _too_few(self, n: int, what: str) -> str:
         c = self.config
@@ -395,6 +416,8 @@ class EquActPolicy(Policy):
     # ---------------------------------------------------------------- policy API
     def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         a = self._check_action(batch)  # (b, 10) world
+        if self.colour_swaps is not None and self.training:
+            batch = self._swap_colours(batch)
         scene, cond, feat = self.encode(batch)
         target = scene.to_canonical(a[:, None, :3])[:, 0]  # (b, 3) float64
         loss_t, metrics = self._translation_loss(scene, cond, feat, target)
