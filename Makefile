@@ -91,7 +91,7 @@ repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 	  --episodes $(EPISODES) --workers 2 --no-progress
 
 # E3Flow (wrist camera + points, rectified flow, Euler 10) and SDP (same network, no images;
-# trained as diffusion, sampled by DDIM 10) side by side, one core each, on stores with the wrist
+# trained as DDPM, sampled by DDPM in 10 strided steps: what the README's SDP rows ran) side by side, one core each, on stores with the wrist
 # camera; batch 16 (twice the steps of batch 32 in the same minutes: 1,987 steps scored 85% where
 # 997 at batch 32 scored 15%, docs/e3flow.md); evaluated in canonical / se3 / sim3
 MINUTES_E3FLOW ?= 30
@@ -109,7 +109,7 @@ repro-e3flow: $(RUNS)/$(E3FLOW_TASK)_10_wrist.zarr
 	OMP_NUM_THREADS=1 $(EQ) train --policy e3flow $(E3FLOW_RECIPE) $(E3FLOW_FLAGS) --data $< \
 	  --out $(RUNS)/e3flow_$(E3FLOW_TASK) --minutes $(MINUTES_E3FLOW) & \
 	OMP_NUM_THREADS=1 $(EQ) train --policy sdp $(E3FLOW_RECIPE) --data $< \
-	  --set scheduler.kind='"ddim"' --set scheduler.num_inference_steps=10 \
+	  --set scheduler.num_inference_steps=10 \
 	  --out $(RUNS)/sdp_$(E3FLOW_TASK) --minutes $(MINUTES_E3FLOW) & wait
 	for p in e3flow sdp; do \
 	  $(EQ) eval --run $(RUNS)/$${p}_$(E3FLOW_TASK) --settings canonical,se3,sim3 \

@@ -78,7 +78,7 @@ RECIPES: dict[str, Recipe] = {
         lr=1e-3,
         steps_per_s=1.28,
         episode_s=4.0,
-        flags=("--set", 'scheduler.kind="ddim"', "--set", "scheduler.num_inference_steps=10"),
+        flags=("--set", "scheduler.num_inference_steps=10"),  # DDPM in 10 strided steps
     ),
 }
 WARMUP = 200
