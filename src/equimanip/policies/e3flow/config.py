@@ -94,7 +94,8 @@ class SphericalPolicyConfig(PolicyConfig):
             paper): softmax-weighted means of the first level's sample positions, weights
             from their invariant features, as EquiBot's encoder has (``encoder_keypoints``
             there); each is an l = 1 vector that can single out a small part more finely
-            than the one pooled gripper node.
+            than the one pooled gripper node. 8 scored 60% on `open_drawer` (65% without;
+            docs/e3flow.md), so the default stays 0.
     """
 
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
