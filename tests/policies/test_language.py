@@ -177,19 +177,21 @@ def test_conditioner_shapes_masking_and_determinism():
         LanguageConfig(dim=32, heads=5)
 
 
-def test_the_condition_learns_token_order_and_old_checkpoints_load_order_blind():
-    """Two instructions that differ only in order ("red ... blue" / "blue ... red") must get
-    different conditions. The position embedding starts at zeros (the order-blind network:
-    swapped tokens give the same condition) and training tells the two apart; without it,
-    attention could not. A state dict saved before the embedding existed loads with zeros."""
-    cfg = LanguageConfig(encoder="learned", dim=32, heads=4, layers=1, out_dim=1, max_tokens=6)
+@pytest.mark.parametrize("positions", [True, False])
+def test_the_condition_learns_token_order_only_with_positions(positions):
+    """Two instructions that differ only in order ("red ... blue" / "blue ... red"): with the
+    position embedding (zeros at the start, so both begin equal) training tells them apart;
+    without it the readout is order-blind, whatever the training."""
+    cfg = LanguageConfig(
+        encoder="learned", dim=32, heads=4, layers=1, out_dim=1, max_tokens=6, positions=positions
+    )
     torch.manual_seed(0)
     cond = LanguageConditioner(8, cfg).double()
     tokens = torch.randn(1, 5, 8, dtype=torch.float64)
     tokens = torch.cat([tokens, tokens[:, [0, 3, 2, 1, 4]]])  # (2, 5, 8): tokens 1, 3 swapped
     mask = torch.ones(2, 5, dtype=torch.bool)
     out = cond(tokens, mask)[:, 0]
-    torch.testing.assert_close(out[0], out[1], rtol=1e-12, atol=1e-12)  # blind at the start
+    torch.testing.assert_close(out[0], out[1], rtol=1e-12, atol=1e-12)  # equal at the start
     opt = torch.optim.Adam(cond.parameters(), lr=1e-2)
     target = torch.tensor([1.0, -1.0], dtype=torch.float64)
     for _ in range(100):
@@ -198,15 +200,13 @@ def test_the_condition_learns_token_order_and_old_checkpoints_load_order_blind()
         loss.backward()
         opt.step()
     out = cond(tokens, mask)[:, 0]
-    assert float(out[0] - out[1]) > 1.5, out  # the two orders now have their own conditions
-    old = {k: v for k, v in cond.state_dict().items() if k != "position"}
-    blind = LanguageConditioner(8, cfg).double()
-    blind.load_state_dict(old)  # strict: the missing key is filled, nothing else differs
-    assert torch.equal(blind.position, torch.zeros_like(blind.position))
-    out = blind(tokens, mask)[:, 0]
-    torch.testing.assert_close(out[0], out[1], rtol=1e-12, atol=1e-12)
-    with pytest.raises(ValueError, match="7 tokens exceed LanguageConfig.max_tokens=6"):
-        cond(torch.randn(2, 7, 8, dtype=torch.float64), torch.ones(2, 7, dtype=torch.bool))
+    if positions:
+        assert float(out[0] - out[1]) > 1.5, out  # the two orders have their own conditions
+        with pytest.raises(ValueError, match="7 tokens exceed LanguageConfig.max_tokens=6"):
+            cond(torch.randn(2, 7, 8, dtype=torch.float64), torch.ones(2, 7, dtype=torch.bool))
+    else:
+        torch.testing.assert_close(out[0], out[1], rtol=1e-9, atol=1e-9)
+        assert "position" not in dict(cond.named_parameters())
 
 
 @pytest.mark.parametrize("kind", ["learned", "minilm"])

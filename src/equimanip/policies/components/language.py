@@ -395,10 +395,15 @@ class LanguageConfig:
     layers: int = 2
     heads: int = 4
     out_dim: int = 128  # condition size (iFiLM's cond_dim)
+    # a learned position embedding on the tokens (zeros at the start): without it the readout
+    # is blind to word order; off by default, the network the measured results ran
+    positions: bool = False
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
             raise ValueError(f"LanguageConfig: encoder={self.encoder!r} not in {ENCODERS}")
+        if not isinstance(self.positions, bool):
+            raise ValueError(f"LanguageConfig: positions={self.positions!r} must be a bool")
         for f in ("max_tokens", "learned_dim", "dim", "layers", "heads", "out_dim"):
             if getattr(self, f) < 1:
                 raise ValueError(f"LanguageConfig: {f}={getattr(self, f)} must be >= 1")
@@ -437,15 +442,15 @@ class _Block(nn.Module):
 
 class LanguageConditioner(nn.Module):
     """Tokens (b, L, token_dim) + mask (b, L) -> the condition (b, out_dim) of every iFiLM:
-    a linear projection plus a learned position embedding, a learned readout token prepended,
-    ``layers`` transformer blocks, the readout's output through LayerNorm + Linear (EquAct's
-    "CLIP + Transformer" stage).
+    a linear projection (plus a learned position embedding with ``cfg.positions``), a learned
+    readout token prepended, ``layers`` transformer blocks, the readout's output through
+    LayerNorm + Linear (EquAct's "CLIP + Transformer" stage).
 
     The position embedding is what lets the readout tell "stack the red block on the blue
-    block" from "... the blue block on the red block": attention alone is blind to token
-    order, and MiniLM's contextual features carry too little of it (without the embedding, a
-    trained model gave the two near-equal conditions). A checkpoint saved before it existed
-    loads with the embedding's initial zeros, which is that older, order-blind network."""
+    block" from "... the blue block on the red block" for certain: attention alone is blind to
+    token order, and MiniLM's contextual features carry little of it (a trained model without
+    the embedding gave the two near-equal conditions). It starts at zeros, i.e. as the
+    order-blind network; off by default (docs/equact.md has what it measured)."""
 
     def __init__(self, token_dim: int, cfg: LanguageConfig) -> None:
         super().__init__()
@@ -453,8 +458,10 @@ class LanguageConditioner(nn.Module):
         self.max_tokens = cfg.max_tokens
         self.inp = nn.Linear(token_dim, cfg.dim)
         # zeros: the network starts as the order-blind one (and draws nothing from the RNG);
-        # the gradient differs per position, so training sets it apart
-        self.position = nn.Parameter(torch.zeros(cfg.max_tokens, cfg.dim))
+        # the gradient differs per position, so training sets them apart
+        self.position = (
+            nn.Parameter(torch.zeros(cfg.max_tokens, cfg.dim)) if cfg.positions else None
+        )
         self.readout = nn.Parameter(torch.randn(1, 1, cfg.dim) / math.sqrt(cfg.dim))
         self.blocks = nn.ModuleList(_Block(cfg.dim, cfg.heads) for _ in range(cfg.layers))
         self.out = nn.Sequential(nn.LayerNorm(cfg.dim), nn.Linear(cfg.dim, cfg.out_dim))
@@ -471,16 +478,11 @@ class LanguageConditioner(nn.Module):
                 f"LanguageConditioner: {L} tokens exceed LanguageConfig.max_tokens="
                 f"{self.max_tokens}"
             )
-        x = self.inp(tokens) + self.position[:L]  # (b, L, dim)
+        x = self.inp(tokens)  # (b, L, dim)
+        if self.position is not None:
+            x = x + self.position[:L]
         x = torch.cat([self.readout.expand(b, 1, -1), x], dim=1)  # (b, 1 + L, dim)
         keep = torch.cat([mask.new_ones(b, 1), mask.bool()], dim=1)  # the readout always attends
         for blk in self.blocks:
             x = blk(x, keep)
         return self.out(x[:, 0])  # (b, out_dim)
-
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
-        # a checkpoint from before the position embedding: zeros reproduce it exactly
-        key = prefix + "position"
-        if key not in state_dict and prefix + "inp.weight" in state_dict:
-            state_dict[key] = torch.zeros_like(self.position)
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
