@@ -100,7 +100,9 @@ class EquActConfig(PolicyConfig):
             keyframe. Ten demonstrations per task show each scene with one instruction, which
             a network can memorise by its geometry; under swaps only the words tell the
             blocks apart. The dataset's vocabulary is closed under the swaps
-            (``make_dataset``). Needs "point_rgb"; beyond the paper.
+            (``make_dataset``). Needs "point_rgb"; beyond the paper. With colour queries and
+            token positions it scored 45.0% over six tasks (45.3 without; docs/equact.md), so
+            it is off by default.
         max_keyframes: keyframe budget per episode of the controller.
     """
 
