@@ -111,6 +111,8 @@ def _network_check(pol, name, dtypes=(torch.float64,), **kw):
         ("e3flow", "sim3", {"obs_keys": ("point_cloud", "agent_pos", "point_rgb", "wrist_rgb")}),
         ("e3flow", "sim3", {"encoder_gripper_axes": False}),
         ("e3flow", "sim3", {"encoder_keypoints": 3}),
+        ("e3flow", "se3", {"gripper_axes": "approach"}),
+        ("sdp", "sim3", {"gripper_axes": "approach"}),
         ("sdp", "se3", {}),
         ("sdp", "sim3", {}),
     ],
@@ -236,6 +238,40 @@ def test_encoder_without_gripper_axes_does_not_see_the_grippers_orientation(name
             assert change < 1e-12, f"the encoding changed by {change:.3g} (relative)"
 
 
+@pytest.mark.parametrize("name", ["e3flow", "sdp"])
+def test_approach_axis_only_does_not_see_the_grippers_roll(name):
+    """gripper_axes="approach": rolling the gripper about its own approach axis (its x / y
+    axes turn, its z axis, position, finger and the scene stay) leaves the whole condition as
+    it was (without the wrist image, which sees the roll); with "xy" it changes. Rolling it
+    off its approach axis changes it either way."""
+    from equimanip.geometry import axis_angle_to_matrix
+
+    data = _batch()
+    agent = data["obs/agent_pos"]
+    rot = agent[..., 3:12].unflatten(-1, (3, 3))  # (b, t, 3, 3), columns x, y, z
+
+    def turned(axis_column):
+        axis = rot[..., :, axis_column]  # (b, t, 3)
+        turn = axis_angle_to_matrix(axis * 1.1)
+        return torch.cat([agent[..., :3], (turn @ rot).flatten(-2), agent[..., 12:]], dim=-1)
+
+    keys = ("point_cloud", "agent_pos", "gravity")
+    for axes in ("approach", "xy"):
+        pol = _fitted(name, gripper_axes=axes, obs_keys=keys)
+        with torch.no_grad():
+            cond = [
+                pol.condition(_obs(pol, data, **over))["cond_sh"]
+                for over in ({}, {"obs/agent_pos": turned(2)}, {"obs/agent_pos": turned(0)})
+            ]
+        roll = float((cond[0] - cond[1]).abs().max() / cond[0].abs().max())
+        tilt = float((cond[0] - cond[2]).abs().max() / cond[0].abs().max())
+        assert tilt > 1e-3, f"{axes}: turning the approach axis should change the condition"
+        if axes == "approach":
+            assert roll < 1e-12, f"the condition changed by {roll:.3g} (relative) under a roll"
+        else:
+            assert roll > 1e-3, "with both axes the condition should see the roll"
+
+
 @pytest.mark.parametrize("group", ["se3", "sim3"])
 def test_training_reads_random_input_subsets_that_move_with_the_scene(group):
     """random_input_points: in training each call reads another random subset of the latest
@@ -292,6 +328,7 @@ SAMPLERS = [
     ("e3flow", {}),  # 10 Euler steps
     ("e3flow", {"flow": FlowConfig(integrator="midpoint", num_inference_steps=4)}),
     ("e3flow", {"encoder_keypoints": 2}),
+    ("e3flow", {"gripper_axes": "approach"}),
     ("sdp", {"scheduler": SchedulerConfig(kind="ddpm", num_inference_steps=10)}),
     ("sdp", {"scheduler": SchedulerConfig(kind="ddim", num_inference_steps=4)}),
 ]
@@ -578,3 +615,5 @@ def test_configs_and_presets():
     assert E3FlowConfig() == paper  # the defaults are the paper's (the trainer's "default")
     with pytest.raises(ValueError, match="encoder_gripper_axes"):
         E3FlowConfig.tiny(encoder_gripper_axes=1)
+    with pytest.raises(ValueError, match="gripper_axes='yaw'"):
+        SDPConfig.tiny(gripper_axes="yaw")

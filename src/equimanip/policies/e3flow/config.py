@@ -25,6 +25,8 @@ __all__ = [
 ]
 
 ACTIVATIONS = ("gate", "s2")
+# the gripper axes the network observes, and how many l = 1 vectors each gives
+GRIPPER_AXES = {"xy": 2, "approach": 1}
 _POINT_KEYS = ("point_cloud", "agent_pos", "gravity", "point_rgb")
 
 
@@ -96,6 +98,13 @@ class SphericalPolicyConfig(PolicyConfig):
             there); each is an l = 1 vector that can single out a small part more finely
             than the one pooled gripper node. 8 scored 60% on `open_drawer` (65% without;
             docs/e3flow.md), so the default stays 0.
+        gripper_axes: which of the gripper's axes the network observes (in the encoder's
+            points and in the condition's proprio): "xy" (its x and y axes: the whole
+            orientation, the paper) or "approach" (its z axis only, x × y: the direction it
+            points, not its roll about it). With "approach" a scene turned about the gripper's
+            approach axis is the same input turned: a top-down gripper over a fixture at any
+            azimuth sees one of the demonstrations' scenes turned, exactly (no wrist camera:
+            the image sees the roll). The sampler's frame still uses the whole orientation.
     """
 
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
@@ -117,6 +126,7 @@ class SphericalPolicyConfig(PolicyConfig):
     random_input_points: bool = False
     encoder_gripper_axes: bool = True
     encoder_keypoints: int = 0
+    gripper_axes: str = "xy"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -129,6 +139,10 @@ class SphericalPolicyConfig(PolicyConfig):
         for f in ("random_input_points", "encoder_gripper_axes"):
             if not isinstance(getattr(self, f), bool):
                 raise ValueError(f"{who}.{f}={getattr(self, f)!r} must be a bool")
+        if self.gripper_axes not in GRIPPER_AXES:
+            raise ValueError(
+                f"{who}.gripper_axes={self.gripper_axes!r} must be one of {sorted(GRIPPER_AXES)}"
+            )
         _pos_ints(who, "encoder_samples", self.encoder_samples)
         _pos_ints(who, "encoder_channels", self.encoder_channels, 2)
         _pos_ints(who, "unet_widths", self.unet_widths)

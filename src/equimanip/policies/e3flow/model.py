@@ -58,7 +58,7 @@ from ..equibot.canon import (
     normalizer_layout,
 )
 from ..equibot.encoder import check_finite, check_point_cloud
-from .config import E3FlowConfig, SDPConfig, SphericalPolicyConfig
+from .config import GRIPPER_AXES, E3FlowConfig, SDPConfig, SphericalPolicyConfig
 from .encoder import SHPointEncoder, pack_sh
 from .unet import SHConditionalUnet1d
 
@@ -77,6 +77,16 @@ WRIST_HINT = (
 def _flat(vectors: Tensor, scalars: Tensor) -> Tensor:
     """(..., 3, 3), (..., 1) -> (..., 10): [position, x axis, y axis, finger]."""
     return torch.cat([vectors.flatten(-2), scalars], dim=-1)
+
+
+def _seen_vectors(vec: Tensor, gripper_axes: str) -> Tensor:
+    """Canonical proprio vectors (b, t, 3, 3) = [position, x axis, y axis] -> the ones the
+    network observes: all of them ("xy"), or [position, x × y] ("approach": the gripper's
+    pointing direction, an l = 1 vector under rotations, without its roll)."""
+    if gripper_axes == "xy":
+        return vec
+    approach = torch.linalg.cross(vec[..., 1, :], vec[..., 2, :], dim=-1)
+    return torch.stack([vec[..., 0, :], approach], dim=-2)
 
 
 def _unflat(x: Tensor) -> tuple[Tensor, Tensor]:
@@ -110,6 +120,7 @@ class SphericalPolicy(Policy):
         self.observes_gravity = "gravity" in c.obs_keys
         self.observes_rgb = "point_rgb" in c.obs_keys
         self.observes_image = "wrist_rgb" in c.obs_keys
+        n_axes = GRIPPER_AXES[c.gripper_axes]
         self.encoder = SHPointEncoder(
             lmax=c.lmax,
             channels=c.encoder_channels,
@@ -121,15 +132,15 @@ class SphericalPolicy(Policy):
             r_max=c.edge_r_max,
             activation=c.activation,
             point_features=3 if self.observes_rgb else 0,
-            # gripper x, y axes (unless encoder_gripper_axes=False) and gravity
-            context_vectors=2 * int(c.encoder_gripper_axes) + int(self.observes_gravity),
+            # gripper x, y (or approach) axes, unless encoder_gripper_axes=False; gravity
+            context_vectors=n_axes * int(c.encoder_gripper_axes) + int(self.observes_gravity),
             context_scalars=1,  # finger opening
             keypoints=c.encoder_keypoints,
         )
         # reference size of the scene (mean cloud spread at fit; NaN until fitted), saved
         self.register_buffer("ref_size", torch.tensor(float("nan"), dtype=torch.float64))
         # proprio of every observed step as SH channels: positions + axes (+ gravity), fingers
-        n_prop = max(c.n_obs_steps * _N_VEC + int(self.observes_gravity), c.n_obs_steps)
+        n_prop = max(c.n_obs_steps * (1 + n_axes) + int(self.observes_gravity), c.n_obs_steps)
         cond_in = c.cond_channels + n_prop
         self.image_encoder: ImageEncoder | None = None
         self.fem: FeatureEnhancement | None = None
@@ -368,10 +379,11 @@ class SphericalPolicy(Policy):
         vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centre, scale)
         vec, sca = _unflat(self.normalizer.normalize(AGENT_KEY, _flat(vec, sca).to(dtype)))
         gravity = [] if o["gravity"] is None else [o["gravity"].to(dtype)]
-        axes = [vec[:, -1, 1:]] if c.encoder_gripper_axes else []
+        seen = _seen_vectors(vec, c.gripper_axes)  # (b, t, 1 + axes, 3)
+        axes = [seen[:, -1, 1:]] if c.encoder_gripper_axes else []
         context = torch.cat([*axes, *gravity], dim=1) if axes or gravity else None  # (b, v, 3)
         enc = self.encoder(points, o["rgb"], context, sca[:, -1])  # (b, M, cond_channels)
-        prop = pack_sh(torch.cat([vec.flatten(1, 2), *gravity], dim=1), sca.flatten(1), c.lmax)
+        prop = pack_sh(torch.cat([seen.flatten(1, 2), *gravity], dim=1), sca.flatten(1), c.lmax)
         cond_sh = torch.cat([enc, prop], dim=-1)  # (b, M, cond_channels + n_prop)
         if self.observes_image:
             image = self.image_encoder(o["wrist"], generator=generator)  # (b, t, d)
