@@ -105,6 +105,8 @@ class SphericalPolicyConfig(PolicyConfig):
             approach axis is the same input turned: a top-down gripper over a fixture at any
             azimuth sees one of the demonstrations' scenes turned, exactly (no wrist camera:
             the image sees the roll). The sampler's frame still uses the whole orientation.
+            On `open_drawer` E3Flow with "approach" scored 53% (65 with "xy"; its failures no
+            longer follow the drawer's azimuth, docs/e3flow.md), so "xy" stays.
     """
 
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
