@@ -129,23 +129,26 @@ repro-dp: $(RUNS)/$(DP_TASK)_10_wrist.zarr
 	  --episodes $(E3FLOW_EPISODES) --workers 2 --no-progress
 
 # EquAct: one model for all six tasks (10 canonical demonstrations each, point colours: the tasks
-# name their targets by colour; no data/state, whose width differs between tasks), MiniLM
-# instruction features (the optional `language` extra), 60 minutes, 50 episodes per task and setting
+# name their targets by colour; no data/state, whose width differs between tasks; clouds cropped
+# above the table, as EquiBot's and E3Flow's stores: the table's points were 84-97% of the
+# 1024), MiniLM instruction features (the optional `language` extra), 60 minutes, 50 episodes
+# per task and setting. EQUACT_STORE=multi6_10_rgb: the clouds with the table (the older rows)
 MINUTES_EQUACT ?= 60
 EQUACT_EPISODES ?= 50
-# extra EquAct flags and the run's folder under runs/, e.g. EQUACT_FLAGS='--set colour_queries=2'
-# EQUACT_RUN=equact_colour (the README's second mean row)
-EQUACT_FLAGS ?=
+# EquAct flags (default: two colour queries, what the README's rows ran) and the run's folder
+# under runs/, e.g. EQUACT_STORE=multi6_10_rgb EQUACT_RUN=equact_colour (the README's last row)
+EQUACT_FLAGS ?= --set colour_queries=2
 EQUACT_RUN ?= equact_multi6
+EQUACT_STORE ?= multi6_10_rgb_above
 ALL_TASKS := pick_place stack_blocks peg_insert press_button open_drawer slope_store
-$(RUNS)/multi6_10_rgb.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.py src/equimanip/data/collect.py
+$(RUNS)/multi6_10_rgb_above.zarr $(RUNS)/multi6_10_rgb.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.py src/equimanip/data/collect.py
 	rm -rf $@
 	for task in $(ALL_TASKS); do \
 	  $(EQ) collect --task $$task --episodes 10 --point-rgb --no-wrist-rgb --no-state --append \
-	    --no-progress --out $@ || exit 1; \
+	    $(if $(findstring _above,$@),--no-table-points) --no-progress --out $@ || exit 1; \
 	done
 
-repro-equact: $(RUNS)/multi6_10_rgb.zarr
+repro-equact: $(RUNS)/$(EQUACT_STORE).zarr
 	$(BIN)/pip install --quiet -e '.[language]'
 	OMP_NUM_THREADS=1 $(EQ) train --policy equact --preset cpu --batch-size 8 --lr 5e-4 --warmup 200 \
 	  $(EQUACT_FLAGS) --no-progress --data $< --out $(RUNS)/$(EQUACT_RUN) --minutes $(MINUTES_EQUACT)
