@@ -100,6 +100,8 @@ E3FLOW_TASK ?= pick_place
 E3FLOW_RECIPE := --preset cpu --batch-size 16 --warmup 200 --lr 1e-3 --no-progress
 # extra E3Flow flags, e.g. E3FLOW_FLAGS='--set noise_draws=2' (the README's pick_place row)
 E3FLOW_FLAGS ?=
+# extra SDP flags, e.g. SDP_FLAGS='--set gripper_axes=approach' (the README's second SDP open_drawer row)
+SDP_FLAGS ?=
 $(RUNS)/%_10_wrist.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.py src/equimanip/data/collect.py
 	rm -rf $@
 	$(EQ) collect --task $* --setting canonical --episodes 10 --no-table-points --n-points 256 \
@@ -108,7 +110,7 @@ $(RUNS)/%_10_wrist.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs
 repro-e3flow: $(RUNS)/$(E3FLOW_TASK)_10_wrist.zarr
 	OMP_NUM_THREADS=1 $(EQ) train --policy e3flow $(E3FLOW_RECIPE) $(E3FLOW_FLAGS) --data $< \
 	  --out $(RUNS)/e3flow_$(E3FLOW_TASK) --minutes $(MINUTES_E3FLOW) & \
-	OMP_NUM_THREADS=1 $(EQ) train --policy sdp $(E3FLOW_RECIPE) --data $< \
+	OMP_NUM_THREADS=1 $(EQ) train --policy sdp $(E3FLOW_RECIPE) $(SDP_FLAGS) --data $< \
 	  --set scheduler.num_inference_steps=10 \
 	  --out $(RUNS)/sdp_$(E3FLOW_TASK) --minutes $(MINUTES_E3FLOW) & wait
 	for p in e3flow sdp; do \
