@@ -86,8 +86,9 @@ class SphericalPolicyConfig(PolicyConfig):
             keep the evenly spaced ones. The draw ignores the coordinates: the symmetry stays
             exact. 128 of 256 points scored lower on `open_drawer` (40 against 65%) and no
             higher on `pick_place` (75%; docs/e3flow.md), so it is off by default.
-        encoder_gripper_axes: the gripper's x / y axes as l = 1 inputs of every point of the
-            encoder (True), or only in the condition's proprio (False): without them the
+        encoder_gripper_axes: the gripper's observed axes (``gripper_axes``: x / y, or its
+            approach axis) as l = 1 inputs of every point of the encoder (True), or only in
+            the condition's proprio (False): without them the
             scene's encoding does not depend on the gripper's orientation, and a scene turned
             about the vertical through the gripper (a fixture at another azimuth) is encoded
             as the turned encoding, exactly. On `open_drawer` False scored lower (52 against
