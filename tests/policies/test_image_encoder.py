@@ -8,6 +8,7 @@ from equimanip.policies.components import (
     ImageEncoderConfig,
     ResNet18Trunk,
     crop_images,
+    rotate_images,
 )
 
 
@@ -82,6 +83,50 @@ def test_train_random_crop_eval_centre_crop():
     assert not torch.allclose(a, enc(frames, generator=torch.Generator().manual_seed(2)))
 
 
+def test_rotate_images_turns_about_the_centre():
+    torch.manual_seed(0)
+    img = torch.rand(3, 6, 6, 3, dtype=torch.float64)
+    deg = torch.tensor([0.0, 90.0, -90.0])
+    out = rotate_images(img, deg)
+    torch.testing.assert_close(out[0], img[0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(out[1], torch.rot90(img[1], 1, dims=(0, 1)), rtol=0, atol=1e-12)
+    torch.testing.assert_close(out[2], torch.rot90(img[2], -1, dims=(0, 1)), rtol=0, atol=1e-12)
+    # a frame wider than tall: the central square turns as a square (the aspect ratio is kept)
+    wide = torch.rand(1, 6, 10, 3, dtype=torch.float64)
+    turned = rotate_images(wide, torch.tensor([90.0]))
+    expected = torch.rot90(wide[0, :, 2:8], 1, dims=(0, 1))
+    torch.testing.assert_close(turned[0, :, 2:8], expected, rtol=0, atol=1e-12)
+    # 45 degrees is not a pixel permutation: the corners take the edges' values, nothing is 0
+    ones = rotate_images(torch.ones(1, 8, 8, 3), torch.tensor([45.0]))
+    torch.testing.assert_close(ones, torch.ones(1, 8, 8, 3))
+
+
+def test_training_rotation_is_random_and_off_at_eval():
+    torch.manual_seed(0)
+    cfg = ImageEncoderConfig.tiny(rotation_deg=180.0)
+    enc = ImageEncoder(cfg)
+    plain = ImageEncoder(ImageEncoderConfig.tiny())
+    plain.load_state_dict(enc.state_dict())
+    frames = torch.randint(0, 256, (4, 84, 84, 3), dtype=torch.uint8)
+    enc.eval(), plain.eval()
+    torch.testing.assert_close(enc(frames), plain(frames), rtol=0, atol=0)
+    enc.train(), plain.train()
+    a = enc(frames, generator=torch.Generator().manual_seed(1))
+    b = enc(frames, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.allclose(a, plain(frames, generator=torch.Generator().manual_seed(1)))
+    # rotation_deg = 0 draws nothing more: the crops of a config without it are unchanged
+    zero = ImageEncoder(ImageEncoderConfig.tiny(rotation_deg=0.0))
+    zero.load_state_dict(enc.state_dict())
+    zero.train()
+    torch.testing.assert_close(
+        zero(frames, generator=torch.Generator().manual_seed(3)),
+        plain(frames, generator=torch.Generator().manual_seed(3)),
+        rtol=0,
+        atol=0,
+    )
+
+
 def test_bad_frames_raise_named_errors():
     enc = ImageEncoder(ImageEncoderConfig.tiny())
     ok = torch.zeros(2, 84, 84, 3, dtype=torch.uint8)
@@ -105,6 +150,9 @@ def test_bad_frames_raise_named_errors():
         ImageEncoderConfig(crop_shape=(90, 90))
     with pytest.raises(ValueError, match="pooling"):
         ImageEncoderConfig(pooling="max")
+    for bad in (-1.0, 181.0, float("nan"), "90", True):
+        with pytest.raises(ValueError, match=r"rotation_deg=.* must be a number in \[0, 180\]"):
+            ImageEncoderConfig(rotation_deg=bad)
     with pytest.raises(ValueError, match=r"spatial_softmax pooling needs .* \(32, 32\)"):
         ImageEncoderConfig(image_shape=(40, 40), crop_shape=(32, 32))
     assert ImageEncoderConfig(image_shape=(32, 32), crop_shape=None, pooling="avg")

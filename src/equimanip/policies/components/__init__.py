@@ -6,7 +6,7 @@ from .embedding import SinusoidalEmbedding, sinusoidal_embedding
 from .encoders import ObsEncoderConfig, ObservationEncoder, PointMLPEncoder, StateEncoder
 from .flow import FlowConfig, FlowSampler
 from .head import DiffusionHead
-from .image import ImageEncoder, ImageEncoderConfig, ResNet18Trunk, crop_images
+from .image import ImageEncoder, ImageEncoderConfig, ResNet18Trunk, crop_images, rotate_images
 from .language import (
     ENCODERS,
     MINILM_DIM,
@@ -44,6 +44,7 @@ __all__ = [
     "UNetConfig",
     "build_language",
     "crop_images",
+    "rotate_images",
     "minilm_available",
     "resolve_language_encoder",
     "sinusoidal_embedding",

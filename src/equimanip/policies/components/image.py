@@ -1,6 +1,7 @@
 """Wrist-camera image encoder: a ResNet-18 with GroupNorm, trained from scratch (Diffusion Policy).
 
     wrist_rgb (..., H, W, 3) uint8 (or float in [0, 1])
+      -> [training, rotation_deg > 0: each frame turned by a random angle about its centre]
       -> crop (random in training, centred at eval; 84 -> 76)
       -> [0, 1] -> per-channel (x - mean) / std
       -> ResNet-18 trunk (..., 8w, h', w')       w = 64 ("paper"), 16 ("cpu")
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-__all__ = ["ImageEncoder", "ImageEncoderConfig", "ResNet18Trunk", "crop_images"]
+__all__ = ["ImageEncoder", "ImageEncoderConfig", "ResNet18Trunk", "crop_images", "rotate_images"]
 
 POOLINGS = ("spatial_softmax", "avg")
 
@@ -42,6 +43,11 @@ class ImageEncoderConfig:
         image_shape: (H, W) of the observed frames (checked at every call).
         crop_shape: (h, w) crop, random per frame in training and centred at eval (Diffusion
             Policy: 84 -> 76); None: no crop.
+        rotation_deg: a training augmentation (0: none): each frame turned about its centre by
+            an angle drawn uniformly in ±rotation_deg before the crop (bilinear, edges
+            extended). A wrist camera near the approach axis sees a roll of the gripper as about
+            such a turn, so with E3Flow's ``gripper_axes="approach"`` (the points and proprio
+            blind to the roll) this teaches the image branch to ignore the roll as well.
         width: channels of the stem and first stage; the stages have w, 2w, 4w, 8w (ResNet-18:
             64).
         out_dim: feature size (E3Flow / Diffusion Policy: 128 / 64).
@@ -54,6 +60,7 @@ class ImageEncoderConfig:
 
     image_shape: tuple[int, int] = (84, 84)
     crop_shape: tuple[int, int] | None = (76, 76)
+    rotation_deg: float = 0.0
     width: int = 64
     out_dim: int = 128
     pooling: str = "spatial_softmax"
@@ -68,6 +75,10 @@ class ImageEncoderConfig:
             self.crop_shape = _pair("crop_shape", self.crop_shape)
             if any(c > i for c, i in zip(self.crop_shape, self.image_shape)):
                 raise ValueError(f"{self.crop_shape=} must fit inside {self.image_shape=}")
+        r = self.rotation_deg
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r <= 180.0:
+            raise ValueError(f"ImageEncoderConfig.rotation_deg={r!r} must be a number in [0, 180]")
+        self.rotation_deg = float(r)
         for f in ("width", "out_dim", "num_keypoints", "group_channels"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -202,6 +213,28 @@ def crop_images(
     return images[torch.arange(n, device=dev)[:, None, None], rows, cols]  # (n, h, w, C)
 
 
+def rotate_images(images: Tensor, degrees: Tensor) -> Tensor:
+    """``(n, H, W, C)`` float, ``degrees (n,)`` -> ``(n, H, W, C)``: each image turned about its
+    centre by its angle (bilinear; pixels from outside the frame take the nearest edge's value).
+    Positive angles turn the content counter-clockwise as displayed (row 0 at the top): 90 is
+    ``torch.rot90(images, 1, dims=(1, 2))``."""
+    h, w = images.shape[1:3]
+    angle = degrees.to(images.dtype) * (torch.pi / 180.0)
+    c, s = torch.cos(angle), torch.sin(angle)
+    # grid_sample's coordinates are normalised per axis (x by w / 2, y by h / 2); the rotation
+    # is in pixels, so the off-diagonal terms carry the aspect ratio
+    zero = torch.zeros_like(c)
+    theta = torch.stack(
+        [torch.stack([c, -s * h / w, zero], -1), torch.stack([s * w / h, c, zero], -1)], -2
+    )  # (n, 2, 3): output pixel -> where it is read from in the input
+    x = images.permute(0, 3, 1, 2)  # (n, C, H, W)
+    grid = torch.nn.functional.affine_grid(theta, list(x.shape), align_corners=False)
+    out = torch.nn.functional.grid_sample(
+        x, grid, mode="bilinear", padding_mode="border", align_corners=False
+    )
+    return out.permute(0, 2, 3, 1)
+
+
 class ImageEncoder(nn.Module):
     """``images (..., H, W, 3)`` channels-last, uint8 in 0..255 or float in [0, 1] (the store's
     ``wrist_rgb`` layout) -> ``(..., out_dim)``. Invalid input raises ValueError naming
@@ -256,13 +289,18 @@ class ImageEncoder(nn.Module):
             )
 
     def forward(self, images: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """Random crops (drawn with ``generator``) in training mode, centred crops in eval."""
+        """Random turns and crops (drawn with ``generator``, in that order) in training mode,
+        centred crops in eval."""
         self.check(images)
         lead = images.shape[:-3]
         x = images.reshape(-1, *images.shape[-3:])  # (n, H, W, 3)
+        dtype = self.proj.weight.dtype
+        if self.training and self.config.rotation_deg > 0.0:
+            x = x.to(dtype) / 255.0 if x.dtype == torch.uint8 else x.to(dtype)
+            u = torch.rand(x.shape[0], generator=generator, device=x.device, dtype=dtype)
+            x = rotate_images(x, (2.0 * u - 1.0) * self.config.rotation_deg)
         if self.config.crop_shape is not None:
             x = crop_images(x, self.config.crop_shape, random=self.training, generator=generator)
-        dtype = self.proj.weight.dtype
         x = x.to(dtype) / 255.0 if x.dtype == torch.uint8 else x.to(dtype)
         x = x.permute(0, 3, 1, 2)  # (n, 3, h, w), channels-last in memory
         x = (x - self.mean.to(dtype)) / self.std.to(dtype)
