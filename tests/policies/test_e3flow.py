@@ -272,6 +272,32 @@ def test_approach_axis_only_does_not_see_the_grippers_roll(name):
             assert roll > 1e-3, "with both axes the condition should see the roll"
 
 
+def test_wrist_image_turns_are_a_training_augmentation_only():
+    """image.rotation_deg: in training the condition depends on the generator's turn of the
+    wrist image (the same seed gives the same condition); in evaluation it is the condition of
+    the same weights without the augmentation, bit for bit."""
+    from equimanip.policies.components import ImageEncoderConfig
+
+    keys = ("point_cloud", "agent_pos", "gravity", "wrist_rgb")
+    image = ImageEncoderConfig.tiny(crop_shape=(40, 40), rotation_deg=180.0)
+    turned = _fitted("e3flow", obs_keys=keys, gripper_axes="approach", image=image)
+    plain = _fitted("e3flow", obs_keys=keys, gripper_axes="approach")
+    plain.load_state_dict(turned.state_dict())
+    obs = _obs(turned, _batch())
+    with torch.no_grad():
+        torch.testing.assert_close(
+            turned.condition(obs)["cond_sh"], plain.condition(obs)["cond_sh"], rtol=0, atol=0
+        )
+        turned.train(), plain.train()
+
+        def cond(pol, seed):
+            return pol.condition(obs, torch.Generator().manual_seed(seed))["cond_sh"]
+
+        torch.testing.assert_close(cond(turned, 1), cond(turned, 1), rtol=0, atol=0)
+        assert (cond(turned, 1) - cond(plain, 1)).abs().max() > 1e-6
+    assert turned.config.image.rotation_deg == 180.0 and plain.config.image.rotation_deg == 0.0
+
+
 @pytest.mark.parametrize("group", ["se3", "sim3"])
 def test_training_reads_random_input_subsets_that_move_with_the_scene(group):
     """random_input_points: in training each call reads another random subset of the latest

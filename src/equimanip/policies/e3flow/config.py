@@ -107,8 +107,10 @@ class SphericalPolicyConfig(PolicyConfig):
             azimuth sees one of the demonstrations' scenes turned, exactly (no wrist camera:
             the image sees the roll). The sampler's frame still uses the whole orientation.
             On `open_drawer` E3Flow with "approach" scored 53% (65 with "xy"; its failures no
-            longer follow the drawer's azimuth) and SDP, whose input then is blind to the roll,
-            77% (65 with "xy"; docs/e3flow.md): one task measured, so "xy" stays.
+            longer follow the drawer's azimuth), with "approach" and its wrist image turned at
+            random in training (``image.rotation_deg=180``) 89%, and SDP, whose input then is
+            blind to the roll, 77% (65 with "xy"). On `pick_place` "approach" with the turns
+            scored 50% (85 with "xy"; docs/e3flow.md): a per-task choice, so "xy" stays.
     """
 
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
