@@ -49,6 +49,21 @@ def test_save_gif_roundtrip(tmp_path: Path) -> None:
         save_gif([], tmp_path / "e.gif")
 
 
+def test_a_failed_gif_write_keeps_the_old_gif_and_leaves_no_temp_file(tmp_path, monkeypatch):
+    out = save_gif([np.zeros((8, 8, 3), np.uint8)], tmp_path / "g.gif")
+    before = out.read_bytes()
+
+    def broken_save(self, fp, *args, **kwargs):
+        Path(fp).write_bytes(b"GIF89a half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Image.Image, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_gif([np.full((8, 8, 3), 200, np.uint8)] * 2, out)
+    assert out.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.gif"]
+
+
 def test_bad_args(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="out must end in .gif"):
         Args(task="pick_place", out=tmp_path / "x.mp4")

@@ -63,7 +63,10 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
     tmp = temp_sibling(path)
     try:
-        tmp.write_bytes(data)
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())  # the bytes are on disk before the rename makes them current
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

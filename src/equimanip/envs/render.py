@@ -9,6 +9,7 @@ flag are written in the top-left corner.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -163,18 +164,23 @@ def save_gif(frames: list[np.ndarray], out: Path, fps: float = 10.0) -> Path:
         raise ValueError("frames is empty")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
+    # a name of this process's own: two renders of one GIF never write into one temp file
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     imgs = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
-    imgs[0].save(
-        tmp,
-        format="GIF",
-        save_all=True,
-        append_images=imgs[1:],
-        duration=int(round(1000.0 / fps)),
-        loop=0,
-        optimize=False,
-    )
-    tmp.replace(out)
+    try:
+        imgs[0].save(
+            tmp,
+            format="GIF",
+            save_all=True,
+            append_images=imgs[1:],
+            duration=int(round(1000.0 / fps)),
+            loop=0,
+            optimize=False,
+        )
+        tmp.replace(out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return out
 
 

@@ -120,7 +120,7 @@ def report_paths(out_dir: str | os.PathLike, partial: bool = False) -> dict[str,
 
 
 def _atomic(path: Path, write: Callable[[Path], object]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")  # two writers never share one
     try:
         write(tmp)
         os.replace(tmp, path)
