@@ -98,7 +98,9 @@ MINUTES_E3FLOW ?= 30
 E3FLOW_EPISODES ?= 100
 E3FLOW_TASK ?= pick_place
 E3FLOW_RECIPE := --preset cpu --batch-size 16 --warmup 200 --lr 1e-3 --no-progress
-# extra E3Flow flags, e.g. E3FLOW_FLAGS='--set noise_draws=2' (the README's pick_place row)
+# extra E3Flow flags, e.g. E3FLOW_FLAGS='--set noise_draws=2' (the README's pick_place row) or
+# E3FLOW_FLAGS='--set gripper_axes=approach image.rotation_deg=180' (its open_drawer and
+# slope_store rows: blind to the gripper's roll, the wrist image turned in training)
 E3FLOW_FLAGS ?=
 # extra SDP flags, e.g. SDP_FLAGS='--set gripper_axes=approach' (the README's second SDP open_drawer row)
 SDP_FLAGS ?=

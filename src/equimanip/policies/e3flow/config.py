@@ -108,9 +108,12 @@ class SphericalPolicyConfig(PolicyConfig):
             the image sees the roll). The sampler's frame still uses the whole orientation.
             On `open_drawer` E3Flow with "approach" scored 53% (65 with "xy"; its failures no
             longer follow the drawer's azimuth), with "approach" and its wrist image turned at
-            random in training (``image.rotation_deg=180``) 89%, and SDP, whose input then is
-            blind to the roll, 77% (65 with "xy"). On `pick_place` "approach" with the turns
-            scored 50% (85 with "xy"; docs/e3flow.md): a per-task choice, so "xy" stays.
+            random in training (``image.rotation_deg=180``) 89% (16% on `slope_store`, 4 with
+            "xy"), and SDP, whose input then is
+            blind to the roll, 77% (65 with "xy"). On `pick_place` "approach" scored 49–50% with
+            or without the turns (85 with "xy"): its expert grasps the cube at the one of four
+            yaws nearest the gripper's, a choice the roll decides (docs/e3flow.md). A per-task
+            choice, so "xy" stays.
     """
 
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
