@@ -13,6 +13,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from equimanip.data._atomic import temp_sibling
+
 __all__ = ["markdown_table", "plot_success", "report_paths", "write_report"]
 
 
@@ -120,7 +122,7 @@ def report_paths(out_dir: str | os.PathLike, partial: bool = False) -> dict[str,
 
 
 def _atomic(path: Path, write: Callable[[Path], object]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")  # two writers never share one
+    tmp = temp_sibling(path)  # a fresh name: two writers never share one
     try:
         write(tmp)
         os.replace(tmp, path)

@@ -45,9 +45,10 @@ class ImageEncoderConfig:
             Policy: 84 -> 76); None: no crop.
         rotation_deg: a training augmentation (0: none): each frame turned about its centre by
             an angle drawn uniformly in ±rotation_deg before the crop (bilinear, edges
-            extended). A wrist camera near the approach axis sees a roll of the gripper as about
-            such a turn, so with E3Flow's ``gripper_axes="approach"`` (the points and proprio
-            blind to the roll) this teaches the image branch to ignore the roll as well.
+            extended). Not what a roll of the gripper does to the benchmark's wrist camera
+            (off the approach axis, the fingers in view), but with E3Flow's
+            ``gripper_axes="approach"`` it makes the image features insensitive to the scene
+            turning around the gripper, as the rest of the input is (docs/e3flow.md).
         width: channels of the stem and first stage; the stages have w, 2w, 4w, 8w (ResNet-18:
             64).
         out_dim: feature size (E3Flow / Diffusion Policy: 128 / 64).
@@ -295,13 +296,12 @@ class ImageEncoder(nn.Module):
         lead = images.shape[:-3]
         x = images.reshape(-1, *images.shape[-3:])  # (n, H, W, 3)
         dtype = self.proj.weight.dtype
+        x = x.to(dtype) / 255.0 if x.dtype == torch.uint8 else x.to(dtype)
         if self.training and self.config.rotation_deg > 0.0:
-            x = x.to(dtype) / 255.0 if x.dtype == torch.uint8 else x.to(dtype)
             u = torch.rand(x.shape[0], generator=generator, device=x.device, dtype=dtype)
             x = rotate_images(x, (2.0 * u - 1.0) * self.config.rotation_deg)
         if self.config.crop_shape is not None:
             x = crop_images(x, self.config.crop_shape, random=self.training, generator=generator)
-        x = x.to(dtype) / 255.0 if x.dtype == torch.uint8 else x.to(dtype)
         x = x.permute(0, 3, 1, 2)  # (n, 3, h, w), channels-last in memory
         x = (x - self.mean.to(dtype)) / self.std.to(dtype)
         return self.proj(self.pool(self.trunk(x))).reshape(*lead, self.out_dim)

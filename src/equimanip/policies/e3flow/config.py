@@ -109,8 +109,8 @@ class SphericalPolicyConfig(PolicyConfig):
             On `open_drawer` E3Flow with "approach" scored 53% (65 with "xy"; its failures no
             longer follow the drawer's azimuth), with "approach" and its wrist image turned at
             random in training (``image.rotation_deg=180``) 89% (16% on `slope_store`, 4 with
-            "xy"), and SDP, whose input then is
-            blind to the roll, 77% (65 with "xy"). On `pick_place` "approach" scored 49–50% with
+            "xy"), and SDP, whose input then is blind to the roll, 77% (65 with "xy"). On
+            `pick_place` "approach" scored 49–50% with
             or without the turns (85 with "xy"): its expert grasps the cube at the one of four
             yaws nearest the gripper's, a choice the roll decides (docs/e3flow.md). A per-task
             choice, so "xy" stays.
