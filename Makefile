@@ -98,7 +98,8 @@ MINUTES_E3FLOW ?= 30
 E3FLOW_EPISODES ?= 100
 E3FLOW_TASK ?= pick_place
 E3FLOW_RECIPE := --preset cpu --batch-size 16 --warmup 200 --lr 1e-3 --no-progress
-# extra E3Flow flags, e.g. E3FLOW_FLAGS='--set noise_draws=2' (the README's pick_place row) or
+# extra E3Flow flags, e.g. E3FLOW_FLAGS='--set noise_draws=2 image.rotation_deg=180' (the
+# README's pick_place rows; add '--seed 1' for another training seed) or
 # E3FLOW_FLAGS='--set gripper_axes=approach image.rotation_deg=180' (its open_drawer and
 # slope_store rows: blind to the gripper's roll, the wrist image turned in training)
 E3FLOW_FLAGS ?=
