@@ -50,7 +50,7 @@ class Args:
     """Collect expert demonstrations (successful episodes only) into a zarr store."""
 
     task: str  # task name (see equimanip.envs.TASKS)
-    setting: str = "canonical"  # canonical | se3 | sim3
+    setting: str = "canonical"  # canonical | se3 | sim3 | tilt | tilt:DEG
     episodes: int = 10  # successful episodes to keep (with resume: the store's total)
     out: Path = Path("demos.zarr")  # store path (*.zarr)
     seed: int = 0  # first episode seed (then seed+1, ...)
@@ -130,12 +130,11 @@ def _version() -> str:
 
 
 def _check_task_setting(task: str, setting: str) -> None:
-    from ..envs import SETTINGS, TASKS
+    from ..envs import TASKS, check_setting
 
     if task not in TASKS:
         raise ValueError(f"task must be one of {sorted(TASKS)}, got {task!r}")
-    if setting not in SETTINGS:
-        raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
+    check_setting(setting)
 
 
 def _check_env_limits(args: Args) -> None:

@@ -9,10 +9,11 @@ the scene moved by g = (R, t, s) ∈ SIM(3):
 - every length × s: geom sizes, slide-joint ranges / spring references, solimp widths (geoms,
   joint limits, equality constraints), margins, torsional / rolling friction, actuator ranges;
   the mocap weld has constant impedance (d0 = dmax) and torquescale 1 (measured: exact);
-- gravity -> s R g0; masses are always given explicitly (so they do not change with s), so the
-  inertia of each body scales by s²;
+- gravity -> s R g0 (or kept at g0 with `world_gravity`, the "tilt" setting); masses are always
+  given explicitly (so they do not change with s), so the inertia of each body scales by s²;
 - a slide actuator's gain and a slide joint's damping / stiffness are unchanged (force ∝ s,
-  displacement ∝ s); nothing in the suite uses a hinge (whose gains would scale by s²).
+  displacement ∝ s), a joint's dry friction (frictionloss, a force) × s; nothing in the suite
+  uses a hinge (whose gains would scale by s²).
 
 Only primitive geoms are allowed: box, capsule, sphere (cylinders break the symmetry at 1e-4 m).
 """
@@ -44,6 +45,9 @@ TIMESTEP = 0.005
 SUBSTEPS = 20
 # Default contact impedance width (metres, canonical); scaled by s in every scene.
 SOLIMP_WIDTH = 0.001
+# Dry joint friction: timeconst 2 timesteps, impedance 0.9999 (no distance enters: no width)
+FRICTION_SOLREF = (0.01, 1.0)
+FRICTION_SOLIMP = (0.9999, 0.9999, 0.001, 0.5, 2.0)
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,7 @@ class Joint:
     stiffness: float = 0.0
     springref: float = 0.0  # metres
     armature: float = 0.0
+    frictionloss: float = 0.0  # N, dry friction of the joint (× s under SIM(3): a force)
 
     def __post_init__(self) -> None:
         if self.type != "slide":
@@ -204,6 +209,13 @@ def _joint_xml(j: Joint, s: float) -> str:
         f'springref="{_f(j.springref * s)}"',
         f'armature="{_f(j.armature)}"',
     ]
+    if j.frictionloss:
+        # near-hard dry friction: with the default soft one (solref 0.02 s, impedance 0.9) a
+        # drawer held by 2 N crept 5 cm in 10 s at a 30° tilt; this holds it to 1e-4 m
+        attrs.append(
+            f'frictionloss="{_f(j.frictionloss * s)}" '
+            f'solreffriction="{_f(FRICTION_SOLREF)}" solimpfriction="{_f(FRICTION_SOLIMP)}"'
+        )
     if j.range is not None:
         attrs.append(f'range="{_f(np.asarray(j.range) * s)}" limited="true"')
     return "<joint " + " ".join(attrs) + "/>"
@@ -238,10 +250,16 @@ def _body_xml(b: Body, g: Transform, top: bool) -> list[str]:
     return out
 
 
-def to_xml(scene: Scene, g: Transform, *, name: str = "equimanip") -> str:
-    """MJCF text of `scene` moved by g (see the module docstring for what is scaled)."""
+def to_xml(
+    scene: Scene, g: Transform, *, name: str = "equimanip", world_gravity: bool = False
+) -> str:
+    """MJCF text of `scene` moved by g (see the module docstring for what is scaled).
+
+    world_gravity: keep gravity at world -z, 9.81 m/s² (the "tilt" setting: the workspace moves,
+    the world's gravity does not), instead of moving it with the scene (s R g0)."""
     s = g.s
-    grav = g.R @ np.array([0.0, 0.0, -9.81]) * s
+    g0 = np.array([0.0, 0.0, -9.81])
+    grav = g0 if world_gravity else g.R @ g0 * s
     w = SOLIMP_WIDTH * s
     lines = [
         f'<mujoco model="{name}">',

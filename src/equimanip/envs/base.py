@@ -21,12 +21,16 @@ obs_mode: "state" (agent_pos, state, instruction; fastest), "pc" (+ point_cloud,
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import gymnasium as gym
 import mujoco
 import numpy as np
 import torch
+from torch import Tensor
 
-from ..geometry import Sim3
+from ..geometry import Sim3, axis_angle_to_matrix
 from ._mjcf import SUBSTEPS, Transform, to_xml
 from ._scene import (
     ABOVE_TABLE_Z,
@@ -39,9 +43,23 @@ from ._scene import (
     base_scene,
 )
 
-__all__ = ["EquiManipEnv", "OBS_MODES", "SETTINGS", "sample_transform", "check_transform"]
+__all__ = [
+    "EquiManipEnv",
+    "OBS_MODES",
+    "SETTINGS",
+    "TILT_MAX_DEG",
+    "Setting",
+    "check_setting",
+    "check_transform",
+    "parse_setting",
+    "sample_transform",
+]
 
-SETTINGS = ("canonical", "se3", "sim3")
+# "tilt" also comes as "tilt:DEG" (the tilt angle fixed at DEG degrees), see `parse_setting`
+SETTINGS = ("canonical", "se3", "sim3", "tilt")
+# tilt: the default largest tilt (degrees), the largest at which every task's expert solves >= 90%
+# of seeds (docs/benchmark.md, "The tilt setting": peg_insert limits it)
+TILT_MAX_DEG = 15.0
 OBS_MODES = {
     "state": (),
     "pc": ("point_cloud",),
@@ -50,6 +68,10 @@ OBS_MODES = {
 }
 TRANSLATION_RANGE = 1.0  # se3 / sim3: translation uniform in [-1, 1]^3 m
 SCALE_RANGE = (0.5, 2.0)  # sim3: log-uniform scale
+# what the ``gravity`` observation holds: "world", the physical gravity's direction; "workspace",
+# the workspace's own down axis g·(-z) (what a robot mounted on the workspace knows from its base
+# frame). They differ only in "tilt", where the workspace turns and gravity does not.
+GRAVITY_OBS = ("world", "workspace")
 SETTLE_STEPS = 5  # control steps of settling at reset (gripper holds its start pose)
 MAX_START_NOISE = 0.1  # m: the offset (≤ 2σ a side) keeps the start over the table, 0.3 m up
 
@@ -98,14 +120,74 @@ def _to_sim3(g: Transform) -> Sim3:
     )
 
 
+@dataclass(frozen=True)
+class Setting:
+    """A parsed setting name: ``kind`` in SETTINGS; for "tilt", the tilt angle (degrees) is
+    drawn uniform in [0, tilt_max_deg], or fixed at ``tilt_deg`` ("tilt:DEG")."""
+
+    kind: str
+    tilt_deg: float | None = None
+    tilt_max_deg: float = TILT_MAX_DEG
+
+    @property
+    def world_gravity(self) -> bool:
+        """True when gravity stays world -z (9.81 m/s², unscaled) while the scene moves."""
+        return self.kind == "tilt"
+
+
+def parse_setting(name: str) -> Setting:
+    """ "canonical" | "se3" | "sim3" | "tilt" | "tilt:DEG" -> Setting; ValueError naming the value.
+
+    "tilt": the workspace (table, objects, fixtures, cameras, the gripper's start) moved by a
+    rigid g as in "se3", but gravity stays world -z; g's tilt (the angle between g·z and z) is
+    uniform in [0, TILT_MAX_DEG], its yaw uniform, its translation as "se3". "tilt:DEG" fixes
+    the tilt at DEG degrees (0 <= DEG <= 180), for curves of success against tilt.
+    """
+    if not isinstance(name, str):
+        raise ValueError(f"setting must be a string, got {name!r}")
+    kind, sep, arg = name.partition(":")
+    if kind not in SETTINGS or (sep and kind != "tilt"):
+        raise ValueError(f"setting must be one of {SETTINGS} or 'tilt:DEG', got {name!r}")
+    if not sep:
+        return Setting(kind)
+    try:
+        deg = float(arg)
+    except ValueError:
+        deg = float("nan")
+    if not 0.0 <= deg <= 180.0:  # NaN fails too
+        raise ValueError(f"setting {name!r}: the tilt must be degrees in [0, 180], got {arg!r}")
+    return Setting(kind, tilt_deg=deg)
+
+
+def check_setting(name: str) -> str:
+    """`name` if it is a valid setting name (see `parse_setting`), else ValueError."""
+    parse_setting(name)
+    return name
+
+
+def _tilt_rotation(gen: torch.Generator, tilt_deg: float | None, tilt_max_deg: float) -> Tensor:
+    """(3, 3) float64 R = Rot(horizontal axis at azimuth φ, θ) · Rot_z(ψ): φ, ψ uniform; the angle
+    between R z and z is θ (fixed, or uniform in [0, tilt_max_deg])."""
+    u = torch.rand(3, generator=gen, dtype=torch.float64)
+    theta = math.radians(tilt_deg if tilt_deg is not None else float(u[0]) * tilt_max_deg)
+    phi, psi = 2 * math.pi * float(u[1]), 2 * math.pi * float(u[2])
+    yaw = axis_angle_to_matrix(torch.tensor([0.0, 0.0, psi], dtype=torch.float64))
+    axis = torch.tensor([math.cos(phi), math.sin(phi), 0.0], dtype=torch.float64)
+    return axis_angle_to_matrix(axis * theta) @ yaw
+
+
 def sample_transform(setting: str, seed: int) -> Sim3:
     """The scene transform a setting draws for a seed (identity for canonical)."""
-    if setting not in SETTINGS:
-        raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
-    if setting == "canonical":
+    spec = parse_setting(setting)
+    if spec.kind == "canonical":
         return Sim3.identity()
     gen = torch.Generator().manual_seed(10_007 * int(seed) + 17)
-    rng = SCALE_RANGE if setting == "sim3" else (1.0, 1.0)
+    if spec.kind == "tilt":
+        R = _tilt_rotation(gen, spec.tilt_deg, spec.tilt_max_deg)
+        u = torch.rand(3, generator=gen, dtype=torch.float64)
+        t = (2 * u - 1) * TRANSLATION_RANGE
+        return Sim3(R, t, torch.tensor(1.0, dtype=torch.float64))
+    rng = SCALE_RANGE if spec.kind == "sim3" else (1.0, 1.0)
     return Sim3.random(translation_range=TRANSLATION_RANGE, scale_range=rng, generator=gen)
 
 
@@ -127,9 +209,12 @@ class EquiManipEnv(gym.Env):
         gripper_points: bool = True,
         point_rgb: bool = False,
         start_noise: float = 0.0,
+        gravity_obs: str = "world",
     ):
-        if setting not in SETTINGS:
-            raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
+        self._setting = parse_setting(setting)
+        if gravity_obs not in GRAVITY_OBS:
+            raise ValueError(f"gravity_obs must be one of {GRAVITY_OBS}, got {gravity_obs!r}")
+        self.gravity_obs = gravity_obs
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {tuple(OBS_MODES)}, got {obs_mode!r}")
         if n_points <= 0:
@@ -170,7 +255,9 @@ class EquiManipEnv(gym.Env):
         scene = base_scene()
         self.variation = self.task.build(scene, rng)  # task appends bodies, returns its variation
         self.instruction = self.task.instruction(self.variation)
-        self.xml = to_xml(scene, self._g, name=self.task.name)
+        self.xml = to_xml(
+            scene, self._g, name=self.task.name, world_gravity=self._setting.world_gravity
+        )
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         self.object_names = tuple(self.task.object_names(self.variation))
@@ -335,7 +422,11 @@ class EquiManipEnv(gym.Env):
 
     def gravity_direction(self) -> np.ndarray:
         """(3,) float32 unit vector along gravity ("down"), world frame: it rotates with the
-        scene in ``se3`` / ``sim3`` (the model's gravity is s R g0)."""
+        scene in ``se3`` / ``sim3`` (the model's gravity is s R g0) and stays world -z in
+        ``tilt``; with ``gravity_obs="workspace"``, the workspace's down axis g·(-z) instead
+        (equal to gravity in every setting but ``tilt``)."""
+        if self.gravity_obs == "workspace":
+            return (-self._g.R[:, 2]).astype(np.float32)
         g = np.asarray(self.model.opt.gravity, dtype=np.float64)
         return (g / np.linalg.norm(g)).astype(np.float32)
 

@@ -411,6 +411,10 @@ class OpenDrawer(Task):
     # the grasp shifted), so a grasp at the centre sat on the window's edge and a policy that
     # imitated it to within a few mm failed whenever it stopped short; 1.5 cm is the middle.
     GRASP_DEPTH = 0.015
+    # The drawer's dry friction (N): with none, a tilt of 10° under world gravity slid the
+    # 0.39 kg drawer open by itself in 5 of 8 seeds (a "success" with no action); 2 N holds it
+    # up to asin(2 / (0.39 · 9.81)) = 31°.
+    DRAWER_FRICTION = 2.0
 
     def build(self, scene, rng):
         xy, yaw = _facing(rng, rng.uniform(0.22, 0.3), spread=0.5)
@@ -425,7 +429,14 @@ class OpenDrawer(Task):
         drawer = Body(
             name="drawer",
             joints=[  # closed (q = 0) is not at a limit: a limit at distance 0 is degenerate
-                Joint("slide", "drawer", axis=(1, 0, 0), range=(-0.002, 0.16), damping=1.0)
+                Joint(
+                    "slide",
+                    "drawer",
+                    axis=(1, 0, 0),
+                    range=(-0.002, 0.16),
+                    damping=1.0,
+                    frictionloss=self.DRAWER_FRICTION,
+                )
             ],
             geoms=[
                 Geom("box", (0.01, 0.1, 0.055), pos=(0.095, 0, 0.08), rgba=dcol, mass=0.1),

@@ -6,25 +6,34 @@ trajectory back by g⁻¹ and report the largest object-position and gripper-pos
 over the whole episode (canonical metres; `relative` = deviation / SCENE_SIZE).
 
 `expert_success_rate(task, setting, seeds)`: fraction of seeds on which the expert succeeds.
+
+`at_rest_motion(task, setting, seed)`: in a setting whose gravity does not turn with the scene
+("tilt"), how far each object moved between its placement and the first observation, and how far
+that first observation is from g·(the canonical first observation), both in canonical metres.
+`tilt_table(...)` runs both over tilt angles (`python -m equimanip.envs.verify tilt`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import argparse
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
 from ..geometry import Sim3
 from . import TASKS, make
-from .base import SETTINGS, sample_transform
+from .base import SETTINGS, TILT_MAX_DEG, parse_setting, sample_transform
 
 __all__ = [
     "Rollout",
     "SCENE_SIZE",
+    "at_rest_motion",
     "expert_rollout",
     "expert_success_rate",
     "symmetry_report",
+    "tilt_table",
     "trajectory_deviation",
 ]
 
@@ -103,7 +112,7 @@ def symmetry_report(
     Returns {"task", "setting", "n", "max_objects", "max_gripper", "relative", "per_g": [...],
     "passed"}; passed uses the benchmark's floor: 1e-6 m for se3, 1e-5 × SCENE_SIZE for sim3.
     """
-    if setting not in SETTINGS or setting == "canonical":
+    if setting not in ("se3", "sim3"):
         raise ValueError(f"setting must be 'se3' or 'sim3', got {setting!r}")
     if n <= 0:
         raise ValueError(f"n must be > 0, got {n}")
@@ -145,6 +154,80 @@ def _failed_seeds(task: str, setting: str, seeds: Iterable[int]) -> list[int]:
     return [s for s in seeds if not expert_rollout(task, setting, s).success]
 
 
+def at_rest_motion(task: str, setting: str, seed: int) -> dict[str, float]:
+    """Object motion at reset in ``setting`` (canonical metres, largest over the objects).
+
+    ``settle``: |x(first observation) − x(placement)| in the setting's own scene, mapped back by
+    g⁻¹ (the 1 mm drop onto the support, plus any sliding the tilt starts);
+    ``vs_canonical``: |g⁻¹·x(first observation) − x_canonical(first observation)| for the same
+    seed: how far the setting's first observation is from g·(the canonical one). Zero to solver
+    precision in se3 / sim3, where gravity turns with the scene.
+    """
+    parse_setting(setting)
+
+    def first_and_placed(name: str):
+        env = make(task, name, seed=seed, obs_mode="state")
+        env.reset(seed=seed)
+        g = env.transform
+        placed = mujoco.MjData(env.model)  # qpos0: the bodies where the scene put them
+        mujoco.mj_forward(env.model, placed)
+        ids = env._obj_ids
+        return g.inv_point(env.data.xpos[ids]), g.inv_point(placed.xpos[ids])
+
+    first, placed = first_and_placed(setting)
+    first_c, _ = first_and_placed("canonical")
+    dist = lambda a, b: float(np.linalg.norm(a - b, axis=-1).max()) if len(a) else 0.0  # noqa: E731
+    return {"settle": dist(first, placed), "vs_canonical": dist(first, first_c)}
+
+
+def tilt_table(
+    tasks: Sequence[str] = tuple(TASKS),
+    degrees: Sequence[float] = (0.0, 15.0, 30.0, 45.0),
+    seeds: Iterable[int] = range(100),
+    echo: bool = True,
+) -> list[dict]:
+    """Expert success and at-rest motion per task and fixed tilt ("tilt:DEG"), one row each:
+    {"task", "deg", "success", "n", "settle_median", "settle_max", "vs_canonical_median",
+    "vs_canonical_max"} (metres). Prints a markdown table as it goes when ``echo``."""
+    seeds = list(seeds)
+    if not seeds:
+        raise ValueError("seeds must be non-empty")
+    rows = []
+    if echo:
+        print(
+            "| task | tilt | expert success | settle median / max (mm) | "
+            "first obs vs g·canonical median / max (mm) |"
+        )
+        print("|---|---|---|---|---|")
+    for task in tasks:
+        for deg in degrees:
+            setting = f"tilt:{deg:g}"
+            ok = [expert_rollout(task, setting, s).success for s in seeds]
+            motion = [at_rest_motion(task, setting, s) for s in seeds]
+            settle = np.array([m["settle"] for m in motion])
+            vs = np.array([m["vs_canonical"] for m in motion])
+            row = {
+                "task": task,
+                "deg": float(deg),
+                "success": float(np.mean(ok)),
+                "n": len(seeds),
+                "settle_median": float(np.median(settle)),
+                "settle_max": float(settle.max()),
+                "vs_canonical_median": float(np.median(vs)),
+                "vs_canonical_max": float(vs.max()),
+            }
+            rows.append(row)
+            if echo:
+                print(
+                    f"| {task} | {deg:g}° | {100 * row['success']:.0f}% | "
+                    f"{1e3 * row['settle_median']:.2f} / {1e3 * row['settle_max']:.2f} | "
+                    f"{1e3 * row['vs_canonical_median']:.3f} / "
+                    f"{1e3 * row['vs_canonical_max']:.3f} |",
+                    flush=True,
+                )
+    return rows
+
+
 def main(n_elements: int = 10, n_seeds: int = 100) -> int:
     """`make repro-envs`: symmetry (n_elements g per setting) and expert success per task.
 
@@ -169,5 +252,36 @@ def main(n_elements: int = 10, n_seeds: int = 100) -> int:
     return 0 if ok else 1
 
 
+def _cli(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m equimanip.envs.verify",
+        description="Symmetry and expert checks of the benchmark (no argument: symmetry + expert "
+        "success in canonical / se3 / sim3; 'tilt': expert success and at-rest motion against "
+        "the tilt angle, gravity kept world -z).",
+    )
+    ap.add_argument("what", nargs="?", choices=("symmetry", "tilt"), default="symmetry")
+    ap.add_argument("--seeds", type=int, default=100, help="episodes per row (seeds 0..N-1)")
+    ap.add_argument("--degrees", default="0,15,30,45", help="tilt angles, comma-separated")
+    ap.add_argument("--tasks", default=",".join(TASKS), help="tasks, comma-separated")
+    a = ap.parse_args(argv)
+    if a.seeds < 1:
+        ap.error(f"--seeds must be >= 1, got {a.seeds}")
+    if a.what == "symmetry":
+        return main(n_seeds=a.seeds)
+    tasks = [t.strip() for t in a.tasks.split(",") if t.strip()]
+    bad = [t for t in tasks if t not in TASKS]
+    if bad or not tasks:
+        ap.error(f"--tasks: {bad or a.tasks!r} not among {sorted(TASKS)}")
+    try:
+        degrees = [float(d) for d in a.degrees.split(",") if d.strip()]
+        for d in degrees:
+            parse_setting(f"tilt:{d:g}")
+    except ValueError as e:
+        ap.error(f"--degrees={a.degrees!r}: {e}")
+    print(f"tilt setting: gravity world -z; default largest tilt {TILT_MAX_DEG:g}°")
+    tilt_table(tasks, degrees, range(a.seeds))
+    return 0
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(_cli())

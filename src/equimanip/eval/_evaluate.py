@@ -273,6 +273,7 @@ def evaluate(
     allow_other_task: bool = False,
     episode_timeout: float | None = None,
     progress: bool = True,
+    gravity_obs: str = "world",
 ) -> dict[str, Any]:
     """Roll out a policy for ``episodes`` episodes in each setting; success with Wilson 95% CIs.
 
@@ -303,12 +304,19 @@ def evaluate(
     marked ``"partial": True`` and written to ``results.partial.{json,md,png}`` in out_dir (a
     complete earlier ``results.json`` stays). An episode that raises with workers=1 does the
     same. ``episode_timeout`` runs the episodes in worker processes even for workers=1.
+    gravity_obs: what the ``gravity`` observation holds (``equimanip.envs.make``): "world"
+    (the physical gravity) or "workspace" (the workspace's down axis, as a robot's base frame
+    gives it); they differ only in the "tilt" settings.
 
     Returns ``{"policy", "task", "trained_task", "other_task", "partial", "failure",
     "seed_offset", "settings": {name: {"episodes", "successes", "success_rate", "ci_low",
     "ci_high", "mean_steps", "results": [per episode]}}, ...}``.
     """
     _check_numbers(episodes, workers, seed_offset, gifs, max_steps, n_points, episode_timeout)
+    from equimanip.envs.base import GRAVITY_OBS
+
+    if gravity_obs not in GRAVITY_OBS:
+        raise ValueError(f"evaluate: gravity_obs={gravity_obs!r} must be one of {GRAVITY_OBS}")
     settings = tuple(settings)
     if not settings:
         raise ValueError("evaluate: settings is empty")
@@ -324,20 +332,28 @@ def evaluate(
         raise ValueError("evaluate: task is required (the run does not name one)")
     _check_task(task, own_info, allow_other_task)
     if make_env is None:
-        from equimanip.envs import SETTINGS, TASKS
+        from equimanip.envs import SETTINGS, TASKS, parse_setting
 
         if task not in TASKS:
             raise ValueError(f"evaluate: task={task!r} is not one of {sorted(TASKS)}")
-        bad = [s for s in settings if s not in SETTINGS]
+        bad = []
+        for s in settings:
+            try:
+                parse_setting(s)
+            except ValueError:
+                bad.append(s)
         if bad:
-            raise ValueError(f"evaluate: settings {bad} are not in {SETTINGS}")
+            raise ValueError(f"evaluate: settings {bad} are not in {SETTINGS} (or 'tilt:DEG')")
     policy, _ = load_for_eval(policy_or_run)
     env_kwargs = env_kwargs_for(policy, info, n_points) if make_env is None else {}
+    if make_env is None and gravity_obs != "world":
+        env_kwargs["gravity_obs"] = gravity_obs
     out = Path(out_dir) if out_dir is not None else None
     jobs = []
     for s in settings:
         for i in range(episodes):
-            gif = str(out / "gifs" / f"{s}_{seed_offset + i}.gif") if out and i < gifs else None
+            name = f"{s.replace(':', '-')}_{seed_offset + i}.gif"  # "tilt:30" -> "tilt-30_…"
+            gif = str(out / "gifs" / name) if out and i < gifs else None
             jobs.append((s, seed_offset + i, gif))
 
     t0 = time.perf_counter()
@@ -406,6 +422,7 @@ def evaluate(
         "partial": failure is not None,
         "failure": failure,
         "seed_offset": seed_offset,
+        "gravity_obs": gravity_obs,
         "episodes_per_setting": episodes,
         "workers": workers,
         "seconds": time.perf_counter() - t0,

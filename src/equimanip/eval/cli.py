@@ -34,7 +34,8 @@ class Args:
     """Evaluate a policy.
 
     run: a training run directory (its EMA policy/) or a saved policy directory; task: task name
-    (default: the run's training task); settings: comma-separated (canonical, se3, sim3);
+    (default: the run's training task); settings: comma-separated (canonical, se3, sim3, tilt,
+    tilt:DEG; see docs/benchmark.md);
     episodes: per setting; seed_offset: first evaluation seed (disjoint from demonstration
     seeds, which start at 0); workers: parallel processes; out: report directory; gifs: record
     the first N episodes of each setting; max_steps: cap episode length (default: the task's);
@@ -43,6 +44,9 @@ class Args:
     before its worker is killed and the evaluation fails (runs episodes in worker processes).
     remote: ws://HOST:PORT of an `equimanip serve` to evaluate instead of --run (needs --out);
     token: the server's token (default $EQUIMANIP_SERVE_TOKEN).
+    gravity_obs: what a policy reading ``gravity`` sees: "world" (the physical gravity: world
+    -z in the tilt settings) or "workspace" (the workspace's down axis, as the robot's base
+    frame gives it; equal to gravity in canonical / se3 / sim3).
     """
 
     run: Path | None = None
@@ -60,6 +64,7 @@ class Args:
     progress: bool = True
     remote: str | None = None
     token: str | None = None
+    gravity_obs: str = "world"
 
     def __post_init__(self) -> None:
         if (self.run is None) == (self.remote is None):
@@ -76,6 +81,8 @@ class Args:
             self.run = Path(self.run)
         if not [s for s in self.settings.split(",") if s.strip()]:
             raise ValueError(f"settings={self.settings!r} names no setting")
+        if self.gravity_obs not in ("world", "workspace"):
+            raise ValueError(f"gravity_obs={self.gravity_obs!r} must be 'world' or 'workspace'")
         for name, low in (("episodes", 1), ("workers", 1), ("seed_offset", 0), ("gifs", 0)):
             if getattr(self, name) < low:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= {low}")
@@ -118,6 +125,7 @@ def _main(args: Args, source: object, own_task: str | None, what: str) -> int:
             allow_other_task=args.allow_other_task,
             episode_timeout=args.episode_timeout,
             progress=args.progress,
+            gravity_obs=args.gravity_obs,
         )
     except EvaluationError as err:
         print(markdown_table(err.results))  # what finished, marked PARTIAL
