@@ -13,6 +13,9 @@ RUNS := runs
 MINUTES_BASELINE ?= 20
 MINUTES_EQUIBOT ?= 30
 EPISODES ?= 100
+# every repro evaluation: canonical, the exact settings (gravity turns with the scene) and tilt
+# (the workspace tilted up to 15° under the world's gravity: docs/benchmark.md)
+EVAL_SETTINGS ?= canonical,se3,sim3,tilt
 HARD_TASK ?= open_drawer
 # the CPU training recipe every repro run uses (README "Measured"); the learning rate per
 # policy (EquiBot's vector-neuron U-Net trains best at 1e-3, dp3's at 3e-4). EquiBot trains
@@ -59,9 +62,11 @@ bench: $(STAMP)
 
 repro: repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact
 
-# symmetry of every task (10 random g per setting) and expert success over 100 seeds
+# symmetry of every task (10 random g per setting) and expert success over 100 seeds; then the
+# tilt setting's expert success and at-rest motion against the tilt angle (docs/benchmark.md)
 repro-envs: $(STAMP)
 	$(BIN)/python -m equimanip.envs.verify
+	$(BIN)/python -m equimanip.envs.verify tilt --seeds 100 --degrees 0,10,15,20,25,30,45
 
 # 256-point clouds cropped above the table (objects, fixtures, gripper), as in the EquiBot / DP3
 # papers; rebuilt when the tasks change (a store from older task definitions is stale)
@@ -74,20 +79,20 @@ $(RUNS)/%_10.zarr: $(STAMP) src/equimanip/envs/tasks.py src/equimanip/envs/base.
 repro-baselines: $(RUNS)/pick_place_10.zarr
 	$(EQ) train --policy dp3 $(RECIPE) $(DP3_FLAGS) --data $< --out $(RUNS)/dp3_pick_place \
 	  --minutes $(MINUTES_BASELINE)
-	$(EQ) eval --run $(RUNS)/dp3_pick_place --settings canonical,se3,sim3 \
+	$(EQ) eval --run $(RUNS)/dp3_pick_place --settings $(EVAL_SETTINGS) \
 	  --episodes $(EPISODES) --workers 2 --no-progress
 
 repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 	for task in pick_place $(HARD_TASK); do \
 	  $(EQ) train --policy equibot $(RECIPE) $(EQUIBOT_FLAGS) --data $(RUNS)/$${task}_10.zarr \
 	    --out $(RUNS)/equibot_$$task --minutes $(MINUTES_EQUIBOT) && \
-	  $(EQ) eval --run $(RUNS)/equibot_$$task --settings canonical,se3,sim3 \
+	  $(EQ) eval --run $(RUNS)/equibot_$$task --settings $(EVAL_SETTINGS) \
 	    --episodes $(EPISODES) --workers 2 --no-progress || exit 1; \
 	done
 	# dp3 beside it on the harder task, for as long (pick_place's dp3 is repro-baselines)
 	$(EQ) train --policy dp3 $(RECIPE) $(DP3_FLAGS) --data $(RUNS)/$(HARD_TASK)_10.zarr \
 	  --out $(RUNS)/dp3_$(HARD_TASK) --minutes $(MINUTES_EQUIBOT)
-	$(EQ) eval --run $(RUNS)/dp3_$(HARD_TASK) --settings canonical,se3,sim3 \
+	$(EQ) eval --run $(RUNS)/dp3_$(HARD_TASK) --settings $(EVAL_SETTINGS) \
 	  --episodes $(EPISODES) --workers 2 --no-progress
 
 # E3Flow (wrist camera + points, rectified flow, Euler 10) and SDP (same network, no images;
@@ -117,7 +122,7 @@ repro-e3flow: $(RUNS)/$(E3FLOW_TASK)_10_wrist.zarr
 	  --set scheduler.num_inference_steps=10 \
 	  --out $(RUNS)/sdp_$(E3FLOW_TASK) --minutes $(MINUTES_E3FLOW) & wait
 	for p in e3flow sdp; do \
-	  $(EQ) eval --run $(RUNS)/$${p}_$(E3FLOW_TASK) --settings canonical,se3,sim3 \
+	  $(EQ) eval --run $(RUNS)/$${p}_$(E3FLOW_TASK) --settings $(EVAL_SETTINGS) \
 	    --episodes $(E3FLOW_EPISODES) --workers 2 --no-progress || exit 1; \
 	done
 
@@ -130,7 +135,7 @@ repro-dp: $(RUNS)/$(DP_TASK)_10_wrist.zarr
 	  --no-progress --data $< --set 'obs_keys=["agent_pos","wrist_rgb"]' \
 	  --set scheduler.kind='"ddim"' --set scheduler.num_inference_steps=10 \
 	  --out $(RUNS)/dp_$(DP_TASK) --minutes $(MINUTES_E3FLOW)
-	$(EQ) eval --run $(RUNS)/dp_$(DP_TASK) --settings canonical,se3,sim3 \
+	$(EQ) eval --run $(RUNS)/dp_$(DP_TASK) --settings $(EVAL_SETTINGS) \
 	  --episodes $(E3FLOW_EPISODES) --workers 2 --no-progress
 
 # EquAct: one model for all six tasks (10 canonical demonstrations each, point colours: the tasks
@@ -158,6 +163,6 @@ repro-equact: $(RUNS)/$(EQUACT_STORE).zarr
 	OMP_NUM_THREADS=1 $(EQ) train --policy equact --preset cpu --batch-size 8 --lr 5e-4 --warmup 200 \
 	  $(EQUACT_FLAGS) --no-progress --data $< --out $(RUNS)/$(EQUACT_RUN) --minutes $(MINUTES_EQUACT)
 	for task in $(ALL_TASKS); do \
-	  $(EQ) eval --run $(RUNS)/$(EQUACT_RUN) --task $$task --settings canonical,se3,sim3 \
+	  $(EQ) eval --run $(RUNS)/$(EQUACT_RUN) --task $$task --settings $(EVAL_SETTINGS) \
 	    --episodes $(EQUACT_EPISODES) --workers 2 --no-progress || exit 1; \
 	done

@@ -36,7 +36,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "a LeRobot v3 / robomimic / zarr dataset -> a zarr store",
     ),
     "export": ("equimanip.commands.dataset_export", "a zarr store -> a LeRobot v3.0 dataset"),
-    "eval": ("equimanip.eval.cli", "evaluate a run under canonical / se3 / sim3"),
+    "eval": ("equimanip.eval.cli", "evaluate a run under canonical / se3 / sim3 / tilt"),
+    "plot": ("equimanip.eval.curve", "success against the tilt angle from eval results (PNG)"),
     "serve": ("equimanip.serve.cli", "serve a run to robots over websockets (msgpack + numpy)"),
     "view": ("equimanip.commands.view", "3-D viewer of a store's episodes (browser, PNG, HTML)"),
     "demo": (

@@ -234,7 +234,11 @@ def main(n_elements: int = 10, n_seeds: int = 100) -> int:
     Prints a markdown table; exits non-zero when a task misses a floor (symmetry, or 95%
     expert success in any setting).
     """
-    print("| task | se3 max dev (m) | sim3 max dev (m) | expert success canonical / se3 / sim3 |")
+    print(
+        "| task | se3 max dev (m) | sim3 max dev (m) | expert success "
+        + " / ".join(SETTINGS)
+        + " |"
+    )
     print("|---|---|---|---|")
     ok = True
     for task in TASKS:
