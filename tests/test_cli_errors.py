@@ -114,3 +114,31 @@ def test_console_script_prints_the_error_and_exits_2(tmp_path):
     assert out.returncode == 2, out.stderr
     assert out.stderr.splitlines()[0].startswith("equimanip eval: error: policy_or_run=")
     assert "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.001, 0.0])
+def test_a_damaged_policy_file_is_one_line_naming_it(tmp_path, capsys, monkeypatch, keep):
+    """A truncated (or emptied) exported policy/model.safetensors: `serve` (and every loader:
+    eval, view, load_policy) says which file, in one line (it was `internal error:
+    SafetensorError` with a traceback and no path)."""
+    import torch
+
+    from equimanip.policies import config_class, load_policy, make_policy, save_policy
+
+    monkeypatch.delenv("EQUIMANIP_DEBUG", raising=False)
+    torch.manual_seed(0)
+    policy = make_policy(config_class("dp").tiny(obs_keys=("agent_pos",)))
+    saved = save_policy(policy, tmp_path / "policy")
+    weights = saved / "model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: int(len(data) * keep)])
+    assert cli.main(["serve", "--run", str(saved), "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    first = err.splitlines()[0]
+    assert first.startswith(f"equimanip serve: error: checkpoint weights '{weights}' are damaged")
+    assert "Traceback" not in err
+    with pytest.raises(ValueError, match="save or export the policy again"):
+        load_policy(saved)
+    weights.unlink()
+    with pytest.raises(FileNotFoundError, match="model.safetensors"):
+        load_policy(saved)

@@ -86,3 +86,55 @@ def test_help_has_an_example(capsys):
         tyro.cli(serve_cli.Args, args=["--help"], prog="equimanip serve")
     out = capsys.readouterr().out
     assert "Example: equimanip serve --run runs/dp3" in out and "--token" in out
+
+
+def test_ready_file_stdout_line_and_one_line_per_refused_handshake(tiny_run, tmp_path):
+    """With --port 0 a supervisor learns the port from one JSON line on stdout, or from
+    --ready-file (written atomically once listening, removed on a clean stop); a connection
+    that is no websocket is one line on stderr (each printed a traceback)."""
+    import json
+    import socket
+    import urllib.error
+    import urllib.request
+
+    from _doc_client import DocClient
+
+    ready = tmp_path / "ready.json"
+    ready.write_text("stale")  # an old server's file: removed before the new one loads
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop(TOKEN_ENV, None)
+    cmd = [sys.executable, "-m", "equimanip.serve.cli", "--run", str(tiny_run), "--port", "0",
+           "--ready-file", str(ready)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)  # fmt: skip
+    try:
+        out, err = _lines(proc.stdout), _lines(proc.stderr)
+        line = json.loads(out.get(timeout=_GUARD_S))
+        where = json.loads(ready.read_text())
+        assert line == {"event": "listening", **where}
+        assert where["host"] == "127.0.0.1" and where["pid"] == proc.pid
+        assert where["url"] == f"ws://127.0.0.1:{where['port']}" and where["port"] > 0
+        assert "on ws://127.0.0.1" in err.get(timeout=10)
+        with pytest.raises(urllib.error.HTTPError, match="426"):  # plain HTTP: refused
+            urllib.request.urlopen(f"http://127.0.0.1:{where['port']}/", timeout=10)
+        socket.create_connection(("127.0.0.1", where["port"]), timeout=10).close()  # a scanner
+        refused = [err.get(timeout=10) for _ in range(2)]
+        for text in refused:
+            assert "refused 127.0.0.1:" in text and "not a websocket handshake" in text, text
+        assert "InvalidUpgrade" in refused[0] and "did not receive a valid HTTP" in refused[1]
+        with DocClient(where["url"]) as c:  # and it serves
+            assert c.reset(0)["seed"] == 0
+            assert c.act({"agent_pos": np.zeros(13, np.float32)})["action"].shape == (10,)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=_GUARD_S) == 0
+        rest = "".join(iter(lambda: err.get(timeout=5), "equimanip serve: stopped\n"))
+        assert "Traceback" not in rest and rest.count("\n") == 0, rest
+        assert out.empty() and not ready.exists()  # one stdout line; no stale address
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_ready_file_in_a_missing_folder_is_refused_before_loading(tmp_path):
+    with pytest.raises(FileNotFoundError, match="ready_file: no such directory"):
+        serve_cli.main(serve_cli.Args(run=tmp_path, port=0, ready_file=tmp_path / "no" / "r"))

@@ -1,5 +1,7 @@
 """The wire format: arrays round-trip exactly; anything outside the protocol is refused by name."""
 
+import re
+
 import msgpack
 import numpy as np
 import pytest
@@ -69,19 +71,37 @@ def test_bad_array_maps_are_named(bad, msg):
     "raw, msg",
     [
         ("a text frame", "expected a binary websocket message"),
-        (b"\xc1\x00garbage", "not valid msgpack"),
-        (msgpack.packb({"type": "act"})[:-2], "not valid msgpack"),  # cut short
-        (msgpack.packb({"type": "a"}) + b"\x01", "not valid msgpack"),  # trailing bytes
-        (b"", "not valid msgpack"),
+        # each decoding error says what was wrong (it was "FormatError: " with nothing after)
+        (b"\xc1\x00garbage", "byte 0xc1 at offset 0 of 9 starts no msgpack value"),
+        (b"\x82\xa4type\xa3act\xa3obs\xc1", "byte 0xc1 at offset 14 of 15"),
+        (msgpack.packb({"type": "act"})[:-2], "ends inside a msgpack value after 8 bytes"),
+        (
+            msgpack.packb({"type": "a"}) + b"\x01",
+            "1 byte follows the first msgpack value (which ends at offset 8)",
+        ),
+        (b"", "the message is empty (0 bytes)"),
+        (b"\x91" * 2000, "nested deeper than msgpack's limit"),
+        (
+            b"\xdd\xff\xff\xff\xff",
+            "declares an array of 4294967295 items, more than its 5 bytes",
+        ),
+        (b"\x81\xa4type\xa2\xff\xfe", "a msgpack str is not valid UTF-8"),
         (msgpack.packb([1, 2]), "must be a msgpack map, got list"),
         (msgpack.packb({"obs": {}}), "needs a string 'type'"),
         (msgpack.packb({"type": 3}), "needs a string 'type'"),
-        (msgpack.packb({1: "x", "type": "a"}), "not valid msgpack"),  # non-string map key
+        (msgpack.packb({1: "x", "type": "a"}), "a map key is a msgpack int; every map key must"),
+        # str and bin keys in one map (sorting them raised TypeError: the server closed, 1011)
+        (msgpack.packb({"type": "act", b"obs": {}}), "map key b'obs' is msgpack bin, not str"),
+        (msgpack.packb({b"type": "act"}), "map key b'type' is msgpack bin"),
+        (
+            msgpack.packb({"type": "a", "o": {"k": {"__ndarray__": 1, b"dtype": "<f4"}}}),
+            "map key b'dtype' is msgpack bin",
+        ),
         (msgpack.packb({"type": "a", "x": msgpack.ExtType(5, b"pickle")}), "extension type 5"),
     ],
 )
 def test_bad_messages_are_named(raw, msg):
-    with pytest.raises(ProtocolError, match=msg):
+    with pytest.raises(ProtocolError, match=re.escape(msg)):
         unpack(raw)
 
 

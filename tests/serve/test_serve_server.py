@@ -6,6 +6,7 @@ import gc
 import threading
 import time
 
+import msgpack
 import numpy as np
 import pytest
 import torch
@@ -39,9 +40,12 @@ def _local_actions(run, seed: int, frames: list[dict]) -> np.ndarray:
     return np.stack([ctrl.act(f) for f in frames])
 
 
-def _raw(url: str):
+def _raw(url: str, reset: bool = True):
     ws = connect(url, compression=None, proxy=None, open_timeout=10).__enter__()
     assert unpack(ws.recv(timeout=10))["type"] == "metadata"
+    if reset:
+        ws.send(pack({"type": "reset", "seed": 0}))
+        assert unpack(ws.recv(timeout=30))["type"] == "reset"
     return ws
 
 
@@ -143,7 +147,16 @@ def test_bad_requests_are_answered_by_name_and_serving_goes_on():
     bad_obs = lambda x: {"type": "act", "obs": {"agent_pos": x}}
     cases = [
         ("text frame", "bad_request", "expected a binary websocket message"),
-        (b"\xc1\x01\x02", "bad_request", "not valid msgpack"),
+        (b"\xc1\x01\x02", "bad_request", "byte 0xc1 at offset 0 of 3 starts no msgpack value"),
+        (b"", "bad_request", "the message is empty"),
+        (pack({"type": "act"})[:-2], "bad_request", "ends inside a msgpack value"),
+        # a map with str and bin keys: was a 1011 close (sorting its keys raised TypeError)
+        (msgpack.packb({"type": "act", b"obs": {}}), "bad_request",
+         "map key b'obs' is msgpack bin, not str"),
+        (msgpack.packb({b"type": "act", "obs": {}}), "bad_request", "map key b'type' is msgpack"),
+        ({"type": "act", "obs": {"agent_pos": {"__ndarray__": 1, "dtype": "<f4", "shape": [13],
+                                               b"data": b"0" * 52}}}, "bad_request",
+         "map key b'data' is msgpack bin"),
         (pack({"type": "fly"}), "bad_request", "unknown message type 'fly'"),
         ({"type": "act"}, "bad_request", "'obs' must be a map"),
         ({"type": "act", "obs": {"agent_pose": np.zeros(13, np.float32)}}, "bad_request",
@@ -164,6 +177,8 @@ def test_bad_requests_are_answered_by_name_and_serving_goes_on():
         noisy, other = _raw(url), PolicyClient(url)
         other.reset(seed=1)
         for payload, code, message in cases:
+            if code == "internal":  # a fresh episode: this act samples a chunk
+                assert _ask(noisy, {"type": "reset", "seed": 0})["type"] == "reset"
             reply = _ask(noisy, payload)
             assert reply["type"] == "error" and reply["error"] == code, (payload, reply)
             assert message in reply["message"], (message, reply["message"])
@@ -200,6 +215,7 @@ def test_a_cloud_that_changes_size_mid_episode_is_named():
     frame = lambda n: {"point_cloud": np.zeros((n, 3), np.float32),
                        "agent_pos": np.zeros(13, np.float32)}  # fmt: skip
     with serve_in_thread(PolicyServer(policy)) as url, PolicyClient(url) as client:
+        client.reset(seed=0)
         client.act(frame(32))
         with pytest.raises(RemoteError, match=r"'point_cloud' has shape \(16, 3\), but this "
                            r"episode's first frame had \(32, 3\)"):  # fmt: skip
@@ -253,6 +269,7 @@ def test_a_late_reply_is_a_timeout_and_the_server_is_not_stuck():
     server = PolicyServer(_SlowPolicy())
     with serve_in_thread(server) as url:
         client = PolicyClient(url, timeout=0.2)
+        client.reset(seed=0)
         with pytest.raises(TimeoutError, match="no reply within 0.2 s"):
             client.act(_frames(1)[0])
         with pytest.raises(ConnectionError, match="is closed"):
@@ -324,4 +341,45 @@ def test_a_thousand_connects_leak_nothing():
         assert seconds < 60, f"1,000 connections took {seconds:.0f} s"
         assert server.connections_total == 1200
         with PolicyClient(url) as client:  # and it still serves
+            client.reset(seed=0)
             assert client.act(obs).shape == (10,)
+
+
+def test_act_before_reset_is_a_named_error_and_infer_needs_none():
+    """An act on a connection that has no episode yet is answered with ``no_episode`` (it
+    silently started an episode with a random seed); the connection goes on, a reset starts
+    the episode, and the stateless infer needs no reset."""
+    server = PolicyServer(ScriptedPolicy())
+    frame = {"agent_pos": np.zeros(13, np.float32)}
+    with serve_in_thread(server) as url:
+        ws = _raw(url, reset=False)
+        for _ in range(2):  # asked twice: the same answer, nothing started meanwhile
+            reply = _ask(ws, {"type": "act", "obs": frame, "id": 5})
+            assert (reply["type"], reply["error"], reply["request"], reply["id"]) == (
+                "error", "no_episode", "act", 5)  # fmt: skip
+            assert "act before reset" in reply["message"] and "'reset'" in reply["message"]
+        window = {"agent_pos": np.zeros((2, 13), np.float32)}
+        assert _ask(ws, {"type": "infer", "obs": window})["type"] == "chunk"
+        assert _ask(ws, {"type": "reset", "seed": 3}) == {"type": "reset", "seed": 3, "episode": 1}
+        assert _ask(ws, {"type": "act", "obs": frame})["step"] == 1
+        with PolicyClient(url) as client, pytest.raises(RemoteError, match="no_episode: act"):
+            client.act(frame)
+        ws.close()
+
+
+def test_an_image_that_changes_dtype_mid_episode_is_named():
+    """A wrist image may come as uint8 (0..255) or float (0..1), but not both in one episode:
+    the controller would stack the two scales into one window silently."""
+    policy = ScriptedPolicy()
+    policy.config.obs_keys = ("wrist_rgb", "agent_pos")
+    frame = lambda img: {"wrist_rgb": img, "agent_pos": np.zeros(13, np.float32)}
+    u8, f32 = np.zeros((8, 8, 3), np.uint8), np.zeros((8, 8, 3), np.float32)
+    with serve_in_thread(PolicyServer(policy)) as url, PolicyClient(url) as client:
+        client.reset(seed=0)
+        client.act(frame(u8))
+        with pytest.raises(RemoteError, match="'wrist_rgb' is float32, but this episode's first "
+                           "frame was uint8"):  # fmt: skip
+            client.act(frame(f32))
+        assert client.act(frame(u8)).shape == (10,)
+        client.reset(seed=0)
+        assert client.act(frame(f32)).shape == (10,)

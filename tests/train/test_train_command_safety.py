@@ -1,11 +1,13 @@
 """``equimanip train``: refused commands write nothing; bad numbers are named."""
 
+import dataclasses
 import json
 import math
 import os
 import shutil
 
 import pytest
+import torch
 from _run_files import snapshot
 
 from equimanip.commands.train import Args, main
@@ -144,3 +146,89 @@ def test_args_need_a_length_and_a_sensible_override(tmp_path):
         "batch_size",
         "seed",
     )
+
+
+def _field_helps() -> dict[str, str]:
+    """Each Args field's own help: the docstring under it in the source."""
+    import ast
+    import inspect
+    import textwrap
+
+    body = ast.parse(textwrap.dedent(inspect.getsource(Args))).body[0].body
+    helps = {}
+    for field, doc in zip(body, body[1:]):
+        if isinstance(field, ast.AnnAssign) and isinstance(doc, ast.Expr):
+            helps[field.target.id] = " ".join(doc.value.value.split())
+    return helps
+
+
+def test_train_help_shows_each_options_own_help(capsys, monkeypatch):
+    """`equimanip train --help`: every option has a help of its own, shown once (the comment
+    above --set once stood under every option after it: tyro gives a comment above a field to
+    each field that follows it without a blank line)."""
+    import tyro
+
+    monkeypatch.setenv("COLUMNS", "100")
+    with pytest.raises(SystemExit):
+        tyro.cli(Args, args=["--help"], prog="equimanip train")
+    shown = "".join(capsys.readouterr().out.replace("│", "").split())  # (wrapped anywhere)
+    helps = _field_helps()
+    assert set(helps) == {f.name for f in dataclasses.fields(Args)}, "a field without help"
+    assert len(set(helps.values())) == len(helps), "two fields share a help"
+    for name, text in helps.items():
+        assert shown.count("".join(text.split())) == 1, (name, text)
+    assert shown.count("every--setaddstothelist") == 1
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--eval-task", "bogus"], "eval_task='bogus' is not a benchmark task"),
+        (["--eval-task", "bogus", "--eval-every", "1"], "eval_task='bogus' is not a benchmark"),
+        (["--eval-every", "1", "--eval-settings", "upside"], "eval_settings: ['upside'] are not"),
+        # the store's task (synthetic_pick) is no benchmark task: refused before writing
+        (
+            ["--eval-every", "1"],
+            "needs eval_task, a benchmark task (the store's task is 'synthetic_pick'",
+        ),
+        (["--device", "cuda"], "device='cuda': "),
+        (["--device", "gpu"], "device='gpu' must be auto, cpu, cuda, cuda:i or mps"),
+    ],
+)
+def test_a_refused_train_is_one_line_and_leaves_no_run_folder(
+    extra, message, stores, tmp_path, capsys, monkeypatch
+):
+    """A train refused for a bad argument writes nothing, not even the run folder (an unknown
+    --eval-task left one behind, or trained with it unused); a device this torch cannot use is
+    one line naming it (it was an internal error with a traceback)."""
+    from equimanip import cli
+
+    monkeypatch.delenv("EQUIMANIP_DEBUG", raising=False)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # a CPU-only torch
+    out = tmp_path / "run"
+    argv = ["train", "--policy", "dp3", "--data", str(stores / "a.zarr"), "--out", str(out),
+            "--steps", "2", "--preset", "tiny", "--batch-size", "8", "--set", "horizon=8",
+            "n_action_steps=4", "--no-progress", "--warmup", "1", *extra]  # fmt: skip
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[0].startswith("equimanip train: error: "), err
+    assert message in err.splitlines()[0], err
+    assert "Traceback" not in err
+    assert not out.exists(), sorted(p.name for p in out.iterdir())
+
+
+def test_the_store_rate_reaches_the_run_and_the_servers_metadata(tmp_path):
+    """A store recorded elsewhere (a LeRobot import: its fps as control_hz, no benchmark task):
+    the run records the rate, the server reports it; its task stays null, as docs/serve.md
+    says."""
+    from equimanip.data import make_synthetic_episodes, write_store
+    from equimanip.serve import PolicyServer
+
+    eps, meta = make_synthetic_episodes(2, 20, 32)
+    meta["attrs"] = {"source": "lerobot", "control_hz": 15, "robot_type": "so100"}
+    write_store(tmp_path / "s.zarr", eps, meta)
+    out = tmp_path / "run"
+    assert main(Args(data=tmp_path / "s.zarr", out=out, steps=1, **_TINY_DP3)) == 0
+    assert json.loads((out / "data.json").read_text())["control_hz"] == 15
+    m = PolicyServer.from_run(out).metadata
+    assert m["control_hz"] == 15.0 and m["run"]["task"] is None

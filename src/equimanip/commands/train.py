@@ -8,8 +8,9 @@ The run directory receives ``policy/`` (the EMA policy, ``load_policy`` reads it
 ``checkpoints/``, ``log.jsonl``, ``train_config.json``, ``policy.json``, ``data.json``,
 ``overrides.json`` (hyperparameters changed on resume) and ``.lock`` (the writer's lock).
 
-A refused command (bad number, run folder in use, checkpoints present without ``--resume``,
-other data or hyperparameters on resume) writes nothing into the run folder.
+A refused command (bad number, an unknown evaluation task or setting, a device this torch
+cannot use, run folder in use, checkpoints present without ``--resume``, other data or
+hyperparameters on resume) writes nothing into the run folder, and creates none.
 """
 
 from __future__ import annotations
@@ -44,53 +45,77 @@ PRESETS = ("default", "cpu", "tiny")
 class Args:
     """Train a policy on a demonstration store.
 
-    policy: registered policy name (dp, dp3, equibot, ...); data: store path (zarr, the
-    diffusion_policy layout); out: run directory; steps / minutes: training length (at least one;
-    with both, whichever ends first); preset: policy sizes (default = the paper's, cpu = the small
-    CPU preset, tiny = test sizes); set: policy-config overrides ``key=value`` (JSON values;
-    nested fields with dots, e.g. ``unet.down_dims=[64,128,256]``); resume: continue the run in
-    ``out`` exactly (its saved policy config is used); eval_*: periodic rollouts of the EMA policy
-    (eval_task defaults to the store's task); compile: ``torch.compile`` the loss (the first step
-    pays minutes of compilation, counted in ``minutes``).
+    Example: equimanip train --policy dp3 --data demos.zarr --out runs/dp3 --steps 3000
+    --preset cpu  (then: equimanip eval --run runs/dp3)
 
     On resume, the hyperparameters (batch_size, lr, weight_decay, warmup, grad_clip, ema, seed)
     must equal the run's recorded ones: pass the same values, or name the ones to change in
-    ``override`` (``--override lr`` or ``--override lr,batch_size``): they apply from the
-    checkpoint's step on and are recorded in ``<out>/overrides.json``. Run settings (steps,
-    minutes, ckpt_every, log_every, eval_*, device, num_workers, compile, progress,
-    tensorboard) change freely: ``--steps`` / ``--minutes`` extend a run.
+    --override. Run settings (steps, minutes, ckpt_every, log_every, eval_*, device,
+    num_workers, compile, progress, tensorboard) change freely: --steps / --minutes extend a run.
     """
 
+    # Each field's help is the docstring under it (tyro shows it under its option). Keep
+    # comments out of this block: tyro gives a comment above a field to every field that
+    # follows it without a blank line (the --set comment once repeated under every option).
     policy: str
+    """registered policy name: dp, dp3, equibot, e3flow, equact, ..."""
     data: Path
+    """the demonstration store (zarr, the diffusion_policy layout)"""
     out: Path
+    """the run directory (policy/, checkpoints/, log.jsonl, ...)"""
     steps: int | None = None
+    """training steps (at least one of steps / minutes; with both, whichever ends first)"""
     minutes: float | None = None
+    """a wall-clock budget in minutes, the time already spent on resume included"""
     batch_size: int = 64
+    """samples per step, over all processes"""
     preset: str = "default"
-    # every --set adds to the list (--set a=1 --set b=2, or --set a=1 b=2): a plain tuple
-    # field would keep only the last --set, silently (tyro's default for a repeated flag)
+    """policy sizes: default (the paper's), cpu (the small CPU preset), tiny (test sizes)"""
     set: tyro.conf.UseAppendAction[tuple[tuple[str, ...], ...]] = ()
+    """policy-config overrides key=value (JSON values; nested fields with dots, e.g.
+    unet.down_dims=[64,128,256]); every --set adds to the list: --set a=1 --set b=2, or
+    --set a=1 b=2"""
     resume: bool = False
+    """continue the run in out exactly (its saved policy config is used)"""
     device: str = "auto"
+    """auto (cuda when available, else cpu), cpu, cuda, cuda:i or mps"""
     seed: int = 0
+    """seed of the weights, the sampler and the noise"""
     lr: float = 1e-4
+    """peak learning rate (AdamW, cosine schedule after the warm-up)"""
     weight_decay: float = 1e-6
+    """AdamW weight decay"""
     warmup: int = 500
+    """learning-rate warm-up steps"""
     grad_clip: float | None = 1.0
+    """clip the gradient norm to this (None: no clipping)"""
     ema: bool = True
+    """keep an EMA of the weights; policy/ is the EMA policy"""
     ckpt_every: int = 1000
+    """steps between checkpoints (0: only at the end)"""
     log_every: int = 50
+    """steps between log.jsonl records (0: none)"""
     num_workers: int = 0
+    """data-loader worker processes"""
     tensorboard: bool = False
+    """also write TensorBoard events into out"""
     progress: bool = True
+    """show a progress bar"""
     eval_every: int = 0
+    """steps between rollouts of the EMA policy in the simulator (0: none)"""
     eval_task: str | None = None
+    """the benchmark task of those rollouts (default: the store's task)"""
     eval_settings: tuple[str, ...] = ("canonical",)
+    """their settings: canonical, se3, sim3, tilt or tilt:DEG"""
     eval_episodes: int = 10
+    """episodes per setting of each evaluation"""
     eval_workers: int = 1
+    """evaluation worker processes"""
     compile: bool = False
+    """torch.compile the loss (the first step pays minutes of compilation, counted in minutes)"""
     override: tuple[str, ...] = ()
+    """on resume, the hyperparameters to change (--override lr, or --override lr,batch_size):
+    they apply from the checkpoint's step on and are recorded in <out>/overrides.json"""
 
     def __post_init__(self) -> None:
         self.data, self.out = Path(self.data), Path(self.out)
@@ -232,6 +257,58 @@ def _check_same_data(saved_path: Path, data_info: dict) -> None:
             )
 
 
+def _check_device(device: str) -> None:
+    """ValueError naming ``device`` when this torch cannot use it (it failed inside the trainer
+    with an AssertionError and a traceback)."""
+    kind, _, index = device.partition(":")
+    if device in ("auto", "cpu"):
+        return
+    if kind == "cuda" and (not index or index.isdigit()):
+        if not torch.cuda.is_available():
+            why = f"this torch ({torch.__version__}) is built without CUDA"
+            if torch.version.cuda is not None:
+                why = (
+                    f"torch {torch.__version__} sees no CUDA device (driver, CUDA_VISIBLE_DEVICES)"
+                )
+            raise ValueError(f"device={device!r}: {why}; use --device cpu (or auto)")
+        n = torch.cuda.device_count()
+        if index and int(index) >= n and "LOCAL_RANK" not in os.environ:
+            raise ValueError(
+                f"device={device!r}: only {n} CUDA device{'s' if n != 1 else ''} visible "
+                f"(cuda:0 to cuda:{n - 1})"
+            )
+        return
+    if device == "mps":
+        mps = getattr(torch.backends, "mps", None)
+        if mps is None or not mps.is_available():
+            raise ValueError(f"device={device!r}: this torch or machine has no MPS (Apple GPU)")
+        return
+    raise ValueError(f"device={device!r} must be auto, cpu, cuda, cuda:i or mps")
+
+
+def _check_eval_args(args: Args) -> None:
+    """ValueError naming an evaluation task or setting the simulator does not have, before
+    anything is written (the first in-run evaluation failed on it, the run folder left)."""
+    if args.eval_every == 0 and args.eval_task is None and args.eval_settings == ("canonical",):
+        return
+    from equimanip.envs import SETTINGS, TASKS, parse_setting
+
+    if args.eval_task is not None and args.eval_task not in TASKS:
+        raise ValueError(
+            f"eval_task={args.eval_task!r} is not a benchmark task: one of {sorted(TASKS)}"
+        )
+    if not args.eval_settings:
+        raise ValueError("eval_settings is empty")
+    bad = []
+    for setting in args.eval_settings:
+        try:
+            parse_setting(setting)
+        except ValueError:
+            bad.append(setting)
+    if bad:
+        raise ValueError(f"eval_settings: {bad} are not in {SETTINGS} (or 'tilt:DEG')")
+
+
 def _refuse_early(args: Args) -> None:
     """The refusals that need no data, before the slow start (the trainer checks them again,
     with everything else, before its first write). Reads only."""
@@ -246,6 +323,8 @@ def _refuse_early(args: Args) -> None:
 def main(args: Args) -> int:
     """Train; returns 0 on success."""
     main_rank = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 writes
+    _check_device(args.device)  # every rank: each one uses a device
+    _check_eval_args(args)
     if main_rank:  # another rank may already be inside train(), holding the lock
         _refuse_early(args)
     saved = args.out / "policy.json"
@@ -276,13 +355,19 @@ def main(args: Args) -> int:
         "table_points": attrs.get("table_points", True),
         "gripper_points": attrs.get("gripper_points", True),
         "point_rgb": attrs.get("point_rgb", False),
+        # the rate the demonstrations were recorded at: collect's control_hz, a LeRobot
+        # import's fps (the policy server's metadata reports it; None: the store does not say)
+        "control_hz": attrs.get("control_hz", attrs.get("fps")),
     }
     task = args.eval_task or attrs.get("task")
     eval_fn = None
     if args.eval_every > 0:
-        if not task or task == "multi":
+        from equimanip.envs import TASKS
+
+        if task not in TASKS:  # None, "multi", or a task recorded elsewhere (robomimic's Lift)
             raise ValueError(
-                f"eval_every={args.eval_every} needs eval_task (the store's task is {task!r})"
+                f"eval_every={args.eval_every} needs eval_task, a benchmark task (the store's "
+                f"task is {task!r}, not one of {sorted(TASKS)})"
             )
         eval_fn = _make_eval_fn(args, task, data_info)
     cfg = TrainConfig(

@@ -531,7 +531,16 @@ def load_policy_weights(policy: Policy, path: str | Path) -> Policy:
 
 
 def _load_weights(policy: Policy, path: Path) -> None:
-    state = load_file(str(path / WEIGHTS_FILE))
+    file = path / WEIGHTS_FILE
+    try:
+        state = load_file(str(file))
+    except FileNotFoundError:
+        raise FileNotFoundError(2, "checkpoint weights are missing", str(file)) from None
+    except Exception as e:  # safetensors' own errors (SafetensorError) name no file
+        raise ValueError(
+            f"checkpoint weights {str(file)!r} are damaged or not a safetensors file "
+            f"({type(e).__name__}: {e}); save or export the policy again"
+        ) from e
     try:
         policy.load_state_dict(state, strict=True)
     except RuntimeError as e:

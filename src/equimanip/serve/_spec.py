@@ -16,6 +16,8 @@ __all__ = ["TEXT_KEYS", "check_observation", "obs_spec"]
 
 # string observations a controller may read (a keyframe policy's language instruction)
 TEXT_KEYS = ("instruction",)
+# an image key's "float_range": it takes uint8 (0..255) or floats within this range
+IMAGE_FLOAT_RANGE = (0.0, 1.0)
 _MAX_TEXT = 4096
 
 Dim = int | str
@@ -32,8 +34,9 @@ def _image_shape(policy: Any, key: str) -> list[Dim]:
 
 def obs_spec(policy: Any) -> Spec:
     """``{key: {"shape": [dims of ONE frame], "dtype": "float32" | "uint8" | None}}`` for each
-    of ``policy.config.obs_keys`` (world frame, metres). A key this table does not know is
-    any array (shape and dtype None)."""
+    of ``policy.config.obs_keys`` (world frame, metres). A uint8 key with ``"float_range":
+    [lo, hi]`` (the wrist image) also takes floats within that range. A key this table does
+    not know is any array (shape and dtype None)."""
     dims: dict[str, int] = {}
     try:
         dims = dict(policy.key_dims())
@@ -45,8 +48,9 @@ def obs_spec(policy: Any) -> Spec:
             spec[k] = {"shape": ["n", int(dims.get(k, 3))], "dtype": "float32"}
         elif k == "point_rgb":
             spec[k] = {"shape": ["n", 3], "dtype": "float32"}
-        elif k == "wrist_rgb":
-            spec[k] = {"shape": _image_shape(policy, k), "dtype": "uint8"}
+        elif k == "wrist_rgb":  # as the image encoder takes it: uint8, or float in [0, 1]
+            spec[k] = {"shape": _image_shape(policy, k), "dtype": "uint8",
+                       "float_range": list(IMAGE_FLOAT_RANGE)}  # fmt: skip
         elif k in ("agent_pos", "gravity") or k in dims:
             spec[k] = {"shape": [int(dims.get(k, 13 if k == "agent_pos" else 3))],
                        "dtype": "float32"}  # fmt: skip
@@ -68,7 +72,8 @@ def check_observation(
     Raises ValueError naming the key and what is wrong: a missing key (listing the keys
     sent), a value that is not an array, a wrong shape or dtype kind (float keys take any
     float dtype, uint8 keys only uint8), string dimensions that disagree between keys, NaN or
-    inf, or a text key that is not a string. Keys outside the spec are ignored."""
+    inf, or a text key that is not a string. A uint8 key with a ``float_range`` also takes
+    any float dtype, every value within the range. Keys outside the spec are ignored."""
     if not isinstance(obs, Mapping):
         raise ValueError(f"'obs' must be a map {{key: array}}, got {type(obs).__name__}")
     lead = [] if window is None else [window]
@@ -104,8 +109,21 @@ def check_observation(
                     f"observation {key!r} must have shape {_shape_text(full)}, got "
                     f"{_shape_text(list(x.shape))}"
                 )
+        span = s.get("float_range")
         if dtype == "uint8" and x.dtype != np.uint8:
-            raise ValueError(f"observation {key!r} must be uint8, got {x.dtype}")
+            if span is None:
+                raise ValueError(f"observation {key!r} must be uint8, got {x.dtype}")
+            if x.dtype.kind != "f":
+                raise ValueError(
+                    f"observation {key!r} must be uint8 (0..255) or floating point in "
+                    f"[{span[0]:g}, {span[1]:g}], got {x.dtype}"
+                )
+            if x.size and np.isfinite(x).all() and not (span[0] <= x.min() and x.max() <= span[1]):
+                raise ValueError(
+                    f"observation {key!r} is {x.dtype} with values in [{float(x.min()):.4g}, "
+                    f"{float(x.max()):.4g}]; floats must be in [{span[0]:g}, {span[1]:g}] "
+                    "(or send uint8 0..255)"
+                )
         if dtype == "float32" and x.dtype.kind != "f":
             raise ValueError(f"observation {key!r} must be floating point, got {x.dtype}")
         if x.dtype.kind == "f" and not np.isfinite(x).all():

@@ -2,18 +2,24 @@
 
     equimanip serve --run runs/dp3                       # ws://127.0.0.1:8765, this machine only
     EQUIMANIP_SERVE_TOKEN=s3cret equimanip serve --run runs/dp3 --host 0.0.0.0 --port 9000
+    equimanip serve --run runs/dp3 --port 0 --ready-file /tmp/dp3.json   # a free port, told
 
-Loads the run as the evaluator does (its EMA ``policy/``, its ``data.json``), prints the URL
-once listening, and serves until Ctrl-C or SIGTERM (exit 0). Each connection gets its own
-controller and observation history; see ``equimanip.serve.protocol`` for the messages and
-``equimanip.serve.PolicyClient`` for a client. Binds to 127.0.0.1 unless ``--host`` says
-otherwise; listening on another interface without a token prints a warning.
+Loads the run as the evaluator does (its EMA ``policy/``, its ``data.json``) and serves until
+Ctrl-C or SIGTERM (exit 0). Once listening it prints ONE JSON line on stdout, ``{"event":
+"listening", "host", "port", "url", "pid"}`` (nothing else is written to stdout), a line for
+people on stderr, and with ``--ready-file PATH`` writes the same ``{"host", "port", "url",
+"pid"}`` to PATH atomically (a reader never sees part of it; an old file at PATH is removed at
+start-up, and the file on a clean stop). Each connection gets its own controller and
+observation history; docs/serve.md is the protocol, ``equimanip.serve.PolicyClient`` a
+client. Binds to 127.0.0.1 unless ``--host`` says otherwise; listening on another interface
+without a token prints a warning.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import os
 import signal
@@ -39,8 +45,10 @@ class Args:
     $EQUIMANIP_SERVE_TOKEN; prefer the variable: arguments are visible to other users);
     device: cpu or cuda[:i]; threads: torch threads for inference (default: half the cores,
     at most 4: threads that compete with other work for the cores slow every call);
-    max_message_mb: larger requests are answered with an error; verbose: log every
-    connection and refused request.
+    max_message_mb: larger requests are answered with an error; ready_file: once listening,
+    write {"host", "port", "url", "pid"} there as JSON (atomically; removed on a clean stop),
+    for a supervisor that started the server with --port 0; verbose: log every connection and
+    refused request.
     """
 
     run: Path
@@ -50,10 +58,13 @@ class Args:
     device: str = "cpu"
     threads: int | None = None
     max_message_mb: float = 16.0
+    ready_file: Path | None = None
     verbose: bool = False
 
     def __post_init__(self) -> None:
         self.run = Path(self.run)
+        if self.ready_file is not None:
+            self.ready_file = Path(self.ready_file)
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port={self.port} must be in [0, 65535] (0: a free port)")
         if self.threads is not None and self.threads < 1:
@@ -64,9 +75,22 @@ class Args:
             raise ValueError("token='' is empty: give a secret or leave it unset")
 
 
+def _check_ready_file(path: Path) -> None:
+    """Refuse a ready file that could not be written, before the slow load; remove an old one
+    (a supervisor polling for the file must not read a server that is gone)."""
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise FileNotFoundError(2, "ready_file: no such directory", str(parent))
+    if path.is_dir():
+        raise IsADirectoryError(21, "ready_file: is a directory", str(path))
+    path.unlink(missing_ok=True)
+
+
 def main(args: Args) -> int:
     """Load the run, serve until interrupted; returns 0."""
     import torch
+
+    from equimanip.data._atomic import write_text_atomic
 
     from .client import TOKEN_ENV
     from .server import PolicyServer, default_threads
@@ -77,6 +101,8 @@ def main(args: Args) -> int:
         stream=sys.stderr,
     )
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
+    if args.ready_file is not None:
+        _check_ready_file(args.ready_file)
     threads = args.threads or default_threads()
     torch.set_num_threads(threads)
     server = PolicyServer.from_run(
@@ -94,6 +120,10 @@ def main(args: Args) -> int:
         )
 
     def ready(url: str) -> None:
+        where = {"host": args.host, "port": server.port, "url": url, "pid": os.getpid()}
+        if args.ready_file is not None:
+            write_text_atomic(args.ready_file, json.dumps(where) + "\n")
+        print(json.dumps({"event": "listening", **where}), flush=True)  # for programs: stdout
         m = server.metadata
         print(
             f"equimanip serve: {m['policy']} from {str(args.run)!r} on {url} "
@@ -115,6 +145,9 @@ def main(args: Args) -> int:
         asyncio.run(run())
     except KeyboardInterrupt:
         pass
+    finally:
+        if args.ready_file is not None:  # no stale address left for a supervisor to read
+            args.ready_file.unlink(missing_ok=True)
     print("equimanip serve: stopped", file=sys.stderr)
     return 0
 

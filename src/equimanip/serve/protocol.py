@@ -1,7 +1,9 @@
 """The wire protocol of ``equimanip serve``: msgpack messages over one websocket, numpy arrays.
 
-Every message is one binary websocket frame holding a msgpack map with a ``"type"`` key.
-An optional ``"id"`` (any msgpack value) in a request is echoed in its reply.
+docs/serve.md is the protocol's full description, for clients in any language; this is a
+summary. Every message is one binary websocket frame holding a msgpack map (str keys only)
+with a ``"type"`` key. An optional ``"id"`` (any msgpack value) in a request is echoed in its
+reply.
 
 Arrays. A numpy array travels as a msgpack map with exactly these keys::
 
@@ -18,13 +20,16 @@ Messages (server -> client first, on connect):
 ``metadata``       sent once on connect: ``protocol`` (PROTOCOL_VERSION), ``policy`` (name),
                    ``obs`` ``{key: {"shape": [...], "dtype": "float32"}}`` for ONE frame
                    (a string dimension such as ``"n"`` is any size, the same for every key
-                   that names it), ``text_keys`` (optional string observations, e.g.
-                   ``instruction``), ``n_obs_steps``, ``horizon``, ``n_action_steps``,
-                   ``action_start``, ``action_dim``, ``control_hz`` (``None`` if unknown),
-                   ``controller``, ``equivariance_group``, ``run`` (the run's data settings:
-                   ``task``, ``n_points``, ...), ``max_message_bytes``
-``error``          ``error`` (a code: ``bad_request``, ``too_large``, ``unauthorized``,
-                   ``internal``), ``message`` (says what was wrong), ``request`` (the type)
+                   that names it; ``wrist_rgb``: uint8, or float in its ``float_range``
+                   [0, 1]), ``obs_keys`` (the policy's keys, in order), ``text_keys``
+                   (optional string observations, e.g. ``instruction``), ``n_obs_steps``,
+                   ``horizon``, ``n_action_steps``, ``action_start``, ``action_dim``,
+                   ``control_hz`` (``None`` if unknown), ``controller``,
+                   ``equivariance_group``, ``run`` (the run's data settings: ``task``,
+                   ``n_points``, ...), ``max_message_bytes``
+``error``          ``error`` (a code: ``bad_request``, ``no_episode``, ``too_large``,
+                   ``unauthorized``, ``internal``), ``message`` (says what was wrong),
+                   ``request`` (the type)
 =================  =====================================================================
 
 Requests (client -> server) and their replies:
@@ -39,7 +44,9 @@ Requests (client -> server) and their replies:
                                                connection's controller keeps the history and
                                                the action queue -> ``{"type": "action",
                                                "action": (action_dim,) float32, world frame,
-                                               "step": int, "new_chunk": bool}``
+                                               "step": int, "new_chunk": bool}``; before
+                                               the connection's first reset: the error
+                                               ``no_episode``
 ``{"type": "infer", "obs": {key: window}}``    stateless: each key holds a window
                                                ``(n_obs_steps, *frame shape)`` -> ``{"type":
                                                "chunk", "actions": (horizon, action_dim)
@@ -52,6 +59,7 @@ Requests (client -> server) and their replies:
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -154,6 +162,12 @@ def _default(obj: Any) -> Any:
 
 
 def _object_hook(d: dict) -> Any:
+    for k in d:
+        if not isinstance(k, str):  # strict_map_key lets msgpack bin (bytes) keys through
+            raise ProtocolError(
+                f"map key {k!r} is msgpack bin, not str; every map key must be a msgpack str "
+                "(in Python, a bytes key packs as bin)"
+            )
     return decode_array(d) if ARRAY_KEY in d else d
 
 
@@ -166,22 +180,77 @@ def pack(msg: Mapping[str, Any]) -> bytes:
     return msgpack.packb(msg, default=_default, use_bin_type=True)
 
 
+def _not_msgpack(why: str) -> ProtocolError:
+    return ProtocolError(f"message is not valid msgpack: {why}")
+
+
+_KEY_TYPE = re.compile(r"^(\w+) is not allowed for map key")
+_TOO_LONG = re.compile(r"^(\d+) exceeds max_(\w+)_len\(\d+\)")
+_WHAT = {"str": "a str of {} bytes", "bin": "a bin of {} bytes", "array": "an array of {} items",
+         "map": "a map of {} entries", "ext": "an ext of {} bytes"}  # fmt: skip
+
+
+def _msgpack_reason(text: str, n: int) -> str:
+    """msgpack's error text, said in the protocol's words."""
+    if m := _KEY_TYPE.match(text):
+        return f"a map key is a msgpack {m.group(1)}; every map key must be a msgpack str"
+    if (m := _TOO_LONG.match(text)) and m.group(2) in _WHAT:
+        what = _WHAT[m.group(2)].format(m.group(1))
+        return f"it declares {what}, more than its {n} bytes can hold (damaged or cut short?)"
+    return text
+
+
 def unpack(data: bytes | bytearray | memoryview | str) -> dict[str, Any]:
-    """msgpack bytes -> a message (arrays decoded). Raises ProtocolError for a text frame,
-    bytes that are not one msgpack value, a value that is not a map with a string ``type``,
-    or a malformed array."""
+    """msgpack bytes -> a message (arrays decoded). Raises ProtocolError naming what is wrong:
+    a text frame, an empty message, a byte that starts no msgpack value (and its offset), a
+    message cut short, bytes after the first value, nesting past msgpack's limit, a map key
+    that is not a string, a value that is not a map with a string ``type``, or a malformed
+    array."""
     if isinstance(data, str):
         raise ProtocolError("expected a binary websocket message holding msgpack, got text")
+    data = bytes(data)
+    n = len(data)
+    if n == 0:
+        raise _not_msgpack("the message is empty (0 bytes); send one msgpack map per frame")
+    # an Unpacker, not unpackb: it tells where decoding stopped. Its length limits follow
+    # max_buffer_size (a declared length past the message's size is refused, never allocated)
+    unpacker = msgpack.Unpacker(
+        object_hook=_object_hook,
+        ext_hook=_no_ext,
+        raw=False,
+        strict_map_key=True,
+        max_buffer_size=n,
+    )
+    unpacker.feed(data)
     try:
-        msg = msgpack.unpackb(
-            data, object_hook=_object_hook, ext_hook=_no_ext, raw=False, strict_map_key=True
-        )
+        msg = unpacker.unpack()
     except ProtocolError:
         raise
-    except (ValueError, TypeError, msgpack.exceptions.ExtraData) as err:
-        # msgpack raises ValueError subclasses (FormatError, StackError, ExtraData) and
-        # TypeError for a non-string map key
-        raise ProtocolError(f"message is not valid msgpack: {type(err).__name__}: {err}") from None
+    except msgpack.OutOfData:
+        raise _not_msgpack(
+            f"the message ends inside a msgpack value after {n} bytes (cut short?)"
+        ) from None
+    except msgpack.FormatError:
+        at = unpacker.tell()
+        byte = f"byte 0x{data[at]:02x} at offset {at}" if at < n else f"the byte at offset {at}"
+        raise _not_msgpack(f"{byte} of {n} starts no msgpack value (is it msgpack?)") from None
+    except msgpack.StackError:
+        raise _not_msgpack(
+            "maps and arrays are nested deeper than msgpack's limit (1024 levels)"
+        ) from None
+    except UnicodeDecodeError as err:
+        raise _not_msgpack(f"a msgpack str is not valid UTF-8 ({err.reason} at byte "
+                           f"{err.start} of the string)") from None  # fmt: skip
+    except (ValueError, TypeError) as err:  # msgpack's own: a map key, a declared length
+        raise _not_msgpack(_msgpack_reason(str(err), n)) from None
+    end = unpacker.tell()
+    if end != n:
+        extra = n - end
+        follow = f"{extra} bytes follow" if extra != 1 else "1 byte follows"
+        raise _not_msgpack(
+            f"{follow} the first msgpack value (which ends at offset {end}); send one message "
+            "per websocket frame"
+        )
     if not isinstance(msg, dict):
         raise ProtocolError(f"a message must be a msgpack map, got {type(msg).__name__}")
     if not isinstance(msg.get("type"), str):

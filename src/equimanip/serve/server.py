@@ -13,8 +13,12 @@ policy is never entered by two threads at once. torch's intra-op threads paralle
 Bad input never ends the server nor another client's session: a message that is not msgpack,
 over ``max_message_bytes``, of an unknown type, or with observations of the wrong keys, shapes
 or dtypes is answered with an ``error`` message naming the problem, and the connection goes
-on. Only a frame over the transport limit (4 x max_message_bytes: it cannot be skipped
-unread) closes its connection, with websocket close code 1009.
+on; an ``act`` before the connection's first ``reset`` is answered with ``no_episode``. Only a
+frame over the transport limit (4 x max_message_bytes: it cannot be skipped unread) closes its
+connection, with websocket close code 1009. A connection that is no websocket (a browser, a
+port scanner, a client that gives up mid-handshake) is logged as one line naming the peer.
+
+The protocol, for a client in any language: docs/serve.md.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import hmac
 import logging
 import os
 import secrets
+import sys
 import threading
 import time
 import weakref
@@ -69,7 +74,7 @@ class _Session:
     shapes of the episode's first step (its history is stacked, so they may not change)."""
 
     __slots__ = ("__weakref__", "controller", "generator", "seed", "episode", "steps", "peer",
-                 "shapes")  # fmt: skip
+                 "shapes", "kinds")  # fmt: skip
 
     def __init__(self, peer: str) -> None:
         self.controller: Any = None
@@ -77,22 +82,74 @@ class _Session:
         self.seed: int | None = None
         self.episode, self.steps, self.peer = 0, 0, peer
         self.shapes: dict[str, tuple[int, ...]] = {}
+        self.kinds: dict[str, str] = {}  # "uint8" or "float", per array key
 
-    def check_same_shapes(self, obs: Mapping[str, Any]) -> None:
-        """ValueError if a frame's shape differs from the episode's first frame's."""
+    def check_same_frames(self, obs: Mapping[str, Any]) -> None:
+        """ValueError if a frame's shape, or its kind of dtype (uint8 / float: an image's
+        0..255 or 0..1), differs from the episode's first frame's. Checks every key before
+        recording any, so that a refused frame leaves the episode as it was."""
+        new_shapes, new_kinds = {}, {}
         for k, x in obs.items():
             shape = getattr(x, "shape", None)
             if shape is None:
                 continue
-            first = self.shapes.setdefault(k, tuple(shape))
+            first = self.shapes.get(k, tuple(shape))
             if first != tuple(shape):
                 raise ValueError(
                     f"observation {k!r} has shape {tuple(shape)}, but this episode's first "
                     f"frame had {first}: keep the shapes within an episode (or reset)"
                 )
+            kind = "float" if x.dtype.kind == "f" else str(x.dtype)
+            was = self.kinds.get(k, kind)
+            if was != kind:
+                raise ValueError(
+                    f"observation {k!r} is {x.dtype}, but this episode's first frame was "
+                    f"{was}: keep one dtype within an episode (or reset)"
+                )
+            new_shapes[k], new_kinds[k] = tuple(shape), kind
+        self.shapes.update(new_shapes)
+        self.kinds.update(new_kinds)
 
     def close(self) -> None:
         self.controller = self.generator = None
+
+
+def _peer(ws: Any) -> str:
+    try:
+        addr = ws.remote_address
+    except Exception:  # a connection whose transport is gone
+        addr = None
+    return ":".join(map(str, addr[:2])) if addr else "?"
+
+
+def _reason(err: BaseException | None) -> str:
+    """``Type: message`` of an exception and the messages of its causes, on one line."""
+    if err is None:
+        return "unknown reason"
+    parts, seen = [f"{type(err).__name__}: {err}"], 0
+    cause = err.__cause__ or err.__context__
+    while cause is not None and seen < 3:
+        text = str(cause)
+        if text and text not in parts[-1]:
+            parts.append(text)
+        cause, seen = cause.__cause__ or cause.__context__, seen + 1
+    text = "; ".join(parts)  # a peer's bytes may be in it: one printable line, kept short
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
+class _HandshakeLog(logging.LoggerAdapter):
+    """websockets' server logger, but a failed opening handshake (an HTTP client or browser, a
+    port scanner or health check, a client that gives up half-way) is ONE line on
+    ``equimanip.serve`` naming the peer and the reason, not an ERROR with a traceback."""
+
+    def log(self, level: int, msg: Any, *args: Any, **kwargs: Any) -> None:
+        if msg == "opening handshake failed":  # logged inside websockets' ``except``
+            ws = (kwargs.get("extra") or {}).get("websocket")
+            log.warning("refused %s: not a websocket handshake (%s)", _peer(ws),
+                        _reason(sys.exc_info()[1]))  # fmt: skip
+            return
+        super().log(level, msg, *args, **kwargs)
 
 
 def _error(code: str, message: str, request: str | None = None, rid: Any = None) -> dict:
@@ -103,9 +160,11 @@ def _error(code: str, message: str, request: str | None = None, rid: Any = None)
 
 
 def _control_hz(info: Mapping[str, Any]) -> float | None:
-    """The run's control rate: data.json's ``control_hz``, else the benchmark's for its tasks."""
-    if info.get("control_hz"):
-        return float(info["control_hz"])
+    """The run's control rate: data.json's ``control_hz`` (a LeRobot import's ``fps``), else
+    the benchmark's for its tasks; None when the run does not say."""
+    for key in ("control_hz", "fps"):
+        if info.get(key):
+            return float(info[key])
     task = info.get("task")
     if not task:
         return None
@@ -212,13 +271,10 @@ class PolicyServer:
         session.controller.reset()
         device = next(iter(self.policy.buffers()), torch.empty(0)).device
         session.generator = torch.Generator(device).manual_seed(seed)
-        session.seed, session.steps, session.shapes = seed, 0, {}
+        session.seed, session.steps, session.shapes, session.kinds = seed, 0, {}, {}
         session.episode += 1
 
     def _act(self, session: _Session, obs: dict) -> dict:
-        if session.controller is None:  # a client that steps without a reset
-            self._new_episode(session, secrets.randbelow(_MAX_SEED))
-            session.check_same_shapes(obs)
         ctrl = session.controller
         before = getattr(ctrl, "n_predictions", None)
         action = np.asarray(ctrl.act(obs), dtype=np.float32)
@@ -227,8 +283,9 @@ class PolicyServer:
         return {"type": "action", "action": action, "step": session.steps, "new_chunk": new}
 
     def _infer(self, session: _Session, obs: dict) -> dict:
-        if session.generator is None:
-            self._new_episode(session, secrets.randbelow(_MAX_SEED))
+        if session.generator is None:  # stateless: noise drawn from a random seed, no episode
+            device = next(iter(self.policy.buffers()), torch.empty(0)).device
+            session.generator = torch.Generator(device).manual_seed(secrets.randbelow(_MAX_SEED))
         device = session.generator.device
         batch: dict[str, Any] = {}
         for k, v in obs.items():
@@ -246,6 +303,13 @@ class PolicyServer:
         return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
 
     async def _answer(self, session: _Session, raw: bytes | str) -> dict | bytes:
+        try:
+            return await self._answer_or_raise(session, raw)
+        except Exception as err:  # a bug outside the request's own handling: one reply, and on
+            log.exception("a message from %s failed", session.peer)
+            return _error("internal", f"{type(err).__name__}: {err}")
+
+    async def _answer_or_raise(self, session: _Session, raw: bytes | str) -> dict | bytes:
         self.requests += 1
         if len(raw) > self.max_message_bytes:
             return _error(
@@ -273,9 +337,16 @@ class PolicyServer:
                 await self._call(self._new_episode, session, seed)
                 reply = {"type": "reset", "seed": seed, "episode": session.episode}
             elif kind == "act":
+                if session.controller is None:
+                    return _error(
+                        "no_episode",
+                        "act before reset: this connection has no episode yet; send "
+                        "{'type': 'reset', 'seed': int or nil} first (and at each new episode)",
+                        kind,
+                        rid,
+                    )
                 obs = check_observation(msg.get("obs"), self.spec)
-                if session.controller is not None:  # (a first step starts a new episode)
-                    session.check_same_shapes(obs)
+                session.check_same_frames(obs)
                 reply = await self._call(self._act, session, obs)
             elif kind == "infer":
                 obs = check_observation(msg.get("obs"), self.spec, window=self.n_obs_steps)
@@ -299,7 +370,7 @@ class PolicyServer:
 
     async def handler(self, ws: ServerConnection) -> None:
         """One connection: metadata, then one reply per request, until it closes."""
-        peer = ":".join(map(str, ws.remote_address[:2])) if ws.remote_address else "?"
+        peer = _peer(ws)
         self.connections_total += 1
         if not self._authorized(ws):
             log.warning("refused %s: wrong or missing token", peer)
@@ -345,6 +416,7 @@ class PolicyServer:
                 max_size=TRANSPORT_FACTOR * self.max_message_bytes,
                 max_queue=4,
                 server_header=None,
+                logger=_HandshakeLog(logging.getLogger("websockets.server"), {}),
             )
         except OSError as err:
             self._executor.shutdown()
