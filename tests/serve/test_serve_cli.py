@@ -138,3 +138,18 @@ def test_ready_file_stdout_line_and_one_line_per_refused_handshake(tiny_run, tmp
 def test_ready_file_in_a_missing_folder_is_refused_before_loading(tmp_path):
     with pytest.raises(FileNotFoundError, match="ready_file: no such directory"):
         serve_cli.main(serve_cli.Args(run=tmp_path, port=0, ready_file=tmp_path / "no" / "r"))
+
+
+def test_an_unusable_device_is_one_line_before_loading(tiny_run, capsys, monkeypatch):
+    """`serve --device cuda` on a CPU-only torch: one line naming the device, exit 2 (it was
+    an internal error: AssertionError, with a traceback)."""
+    import torch
+
+    from equimanip import cli
+
+    monkeypatch.delenv("EQUIMANIP_DEBUG", raising=False)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert cli.main(["serve", "--run", str(tiny_run), "--port", "0", "--device", "cuda"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("equimanip serve: error: device='cuda': torch "), err
+    assert "Traceback" not in err

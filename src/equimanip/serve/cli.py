@@ -86,6 +86,23 @@ def _check_ready_file(path: Path) -> None:
     path.unlink(missing_ok=True)
 
 
+def _check_device(device: str) -> None:
+    """ValueError naming a device this torch cannot use, before the load (moving the policy
+    there failed with an AssertionError and a traceback)."""
+    import torch
+
+    kind = device.partition(":")[0]
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            f"device={device!r}: torch {torch.__version__} has no usable CUDA device (built "
+            f"{'without CUDA' if torch.version.cuda is None else 'with CUDA, none visible'}); "
+            "use --device cpu"
+        )
+    if kind == "mps" and not (getattr(torch.backends, "mps", None) and
+                              torch.backends.mps.is_available()):  # fmt: skip
+        raise ValueError(f"device={device!r}: this torch or machine has no MPS (Apple GPU)")
+
+
 def main(args: Args) -> int:
     """Load the run, serve until interrupted; returns 0."""
     import torch
@@ -101,6 +118,7 @@ def main(args: Args) -> int:
         stream=sys.stderr,
     )
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
+    _check_device(args.device)
     if args.ready_file is not None:
         _check_ready_file(args.ready_file)
     threads = args.threads or default_threads()

@@ -305,7 +305,7 @@ class PolicyServer:
     async def _answer(self, session: _Session, raw: bytes | str) -> dict | bytes:
         try:
             return await self._answer_or_raise(session, raw)
-        except Exception as err:  # a bug outside the request's own handling: one reply, and on
+        except Exception as err:  # a bug outside a request's own handling: a reply, not a 1011
             log.exception("a message from %s failed", session.peer)
             return _error("internal", f"{type(err).__name__}: {err}")
 
