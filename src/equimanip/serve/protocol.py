@@ -200,30 +200,19 @@ def _msgpack_reason(text: str, n: int) -> str:
     return text
 
 
-def unpack(data: bytes | bytearray | memoryview | str) -> dict[str, Any]:
-    """msgpack bytes -> a message (arrays decoded). Raises ProtocolError naming what is wrong:
-    a text frame, an empty message, a byte that starts no msgpack value (and its offset), a
-    message cut short, bytes after the first value, nesting past msgpack's limit, a map key
-    that is not a string, a value that is not a map with a string ``type``, or a malformed
-    array."""
-    if isinstance(data, str):
-        raise ProtocolError("expected a binary websocket message holding msgpack, got text")
-    data = bytes(data)
+def _diagnose(data: bytes) -> None:
+    """Raise the ProtocolError that says why ``data`` is not one msgpack value: decoded again
+    by an Unpacker, which tells where decoding stopped (its length limits follow
+    max_buffer_size: a declared length past the message's size is refused, never allocated).
+    (Twice as slow as unpackb on a valid message, so used only once unpackb failed.)"""
     n = len(data)
-    if n == 0:
-        raise _not_msgpack("the message is empty (0 bytes); send one msgpack map per frame")
-    # an Unpacker, not unpackb: it tells where decoding stopped. Its length limits follow
-    # max_buffer_size (a declared length past the message's size is refused, never allocated)
     unpacker = msgpack.Unpacker(
-        object_hook=_object_hook,
-        ext_hook=_no_ext,
-        raw=False,
-        strict_map_key=True,
+        object_hook=_object_hook, ext_hook=_no_ext, raw=False, strict_map_key=True,
         max_buffer_size=n,
-    )
+    )  # fmt: skip
     unpacker.feed(data)
     try:
-        msg = unpacker.unpack()
+        unpacker.unpack()
     except ProtocolError:
         raise
     except msgpack.OutOfData:
@@ -251,6 +240,28 @@ def unpack(data: bytes | bytearray | memoryview | str) -> dict[str, Any]:
             f"{follow} the first msgpack value (which ends at offset {end}); send one message "
             "per websocket frame"
         )
+    raise _not_msgpack("msgpack could not decode it")  # (unpackb failed, the Unpacker not)
+
+
+def unpack(data: bytes | bytearray | memoryview | str) -> dict[str, Any]:
+    """msgpack bytes -> a message (arrays decoded). Raises ProtocolError naming what is wrong:
+    a text frame, an empty message, a byte that starts no msgpack value (and its offset), a
+    message cut short, bytes after the first value, nesting past msgpack's limit, a map key
+    that is not a string, a value that is not a map with a string ``type``, or a malformed
+    array."""
+    if isinstance(data, str):
+        raise ProtocolError("expected a binary websocket message holding msgpack, got text")
+    if len(data) == 0:
+        raise _not_msgpack("the message is empty (0 bytes); send one msgpack map per frame")
+    try:
+        msg = msgpack.unpackb(
+            data, object_hook=_object_hook, ext_hook=_no_ext, raw=False, strict_map_key=True
+        )
+    except ProtocolError:
+        raise
+    except (ValueError, TypeError):  # msgpack's errors say little: decode again to say what
+        _diagnose(bytes(data))
+        raise  # (not reached: _diagnose raises)
     if not isinstance(msg, dict):
         raise ProtocolError(f"a message must be a msgpack map, got {type(msg).__name__}")
     if not isinstance(msg.get("type"), str):
