@@ -35,7 +35,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "nn"))
 
-from _so2_reference import reference_attention, reference_so2_conv  # noqa: E402
+from _so2_reference import v2_attention, v2_so2_conv  # noqa: E402
 
 from equimanip.nn import GraphAttentionBlock, SO2Convolution  # noqa: E402
 
@@ -130,7 +130,7 @@ def _time_alternately(cases: dict[str, Callable[[], object]], repeats: int, cloc
 
 def bench_block(s: Size, repeats: int, clock) -> dict:
     blk, args, weight = _inputs(s)
-    fns = {"old": reference_attention, "new": _new}
+    fns = {"old": v2_attention, "new": _new}
     agree = _agreement(fns, blk, args, weight)
 
     def forward(fn):
@@ -156,7 +156,7 @@ def bench_conv(e: int, lmax: int, mmax: int, c: int, repeats: int, clock) -> dic
     x = torch.randn(e, (lmax + 1) ** 2, c, generator=g, requires_grad=True)
     v, ef = torch.randn(e, 3, generator=g), torch.rand(e, 8, generator=g)
     w, w_extra = torch.randn(x.shape, generator=g), torch.randn(e, 16, generator=g)
-    fns = {"old": reference_so2_conv, "new": lambda conv, *a: conv(*a)}
+    fns = {"old": v2_so2_conv, "new": lambda conv, *a: conv(*a)}
 
     def forward(fn):
         with torch.no_grad():
@@ -234,7 +234,7 @@ def bench_policy(family: str, repeats: int, clock) -> dict:
     new_forward = GraphAttentionBlock.forward
 
     def old_forward(self, xyz_src, feat_src, xyz_dst, feat_dst, idx=None, cond=None):
-        return reference_attention(self, xyz_src, feat_src, xyz_dst, feat_dst, idx, cond)
+        return v2_attention(self, xyz_src, feat_src, xyz_dst, feat_dst, idx, cond)
 
     def step(forward) -> float:
         GraphAttentionBlock.forward = forward

@@ -137,3 +137,145 @@ def reference_attention(
     if blk.ffn_film is not None:
         hidden = blk.ffn_film(hidden, cond[:, None, :])
     return x + blk.ffn_out(blk.ffn_act(hidden))
+
+
+# --- Frozen copy of the layers as they were on 2026-12-22, before the fused edge pipeline
+# (after the first CPU speed-up above: the whole block in each edge's frame, autograd through
+# per-m blocks). The benchmark's "today" column and the parity tests of the fused layers
+# compare against these. Do not "improve" them either.
+
+
+def _v2_kept_rows(lmax: int, mmax: int) -> tuple[list[tuple[int, int]], Tensor]:
+    order = [(l, 0) for l in range(lmax + 1)]
+    for m in range(1, mmax + 1):
+        order += [(l, m) for l in range(m, lmax + 1)] + [(l, -m) for l in range(m, lmax + 1)]
+    size = (lmax + 1) ** 2
+    start = [sum((2 * j + 1) ** 2 for j in range(l)) for l in range(lmax + 2)]
+    index = torch.full((len(order), size), start[-1])
+    for r, (l, m) in enumerate(order):
+        n = 2 * l + 1
+        index[r, l * l : (l + 1) ** 2] = start[l] + (l + m) * n + torch.arange(n)
+    return order, index.flatten()
+
+
+def v2_kept_rotation(lmax: int, mmax: int, edge_vec: Tensor) -> tuple[Tensor, Tensor]:
+    """(..., E, K, M) kept rows of each edge's D(R) gathered from the Wigner blocks, m-major;
+    (..., E) bool degenerate."""
+    from equimanip.reps import wigner_D_blocks
+
+    order, index = _v2_kept_rows(lmax, mmax)
+    rotation = reference_edge_rotation(edge_vec)
+    degenerate = edge_vec.norm(dim=-1) < _DEGENERATE_EPS
+    keep = (~degenerate).to(rotation.dtype).unsqueeze(-1)
+    blocks = wigner_D_blocks(lmax, rotation)
+    flat = [b.flatten(-2) if l == 0 else b.flatten(-2) * keep for l, b in enumerate(blocks)]
+    flat.append(rotation.new_zeros(*rotation.shape[:-2], 1))
+    d = torch.cat(flat, dim=-1).index_select(-1, index.to(edge_vec.device))
+    return d.unflatten(-1, (len(order), (lmax + 1) ** 2)), degenerate
+
+
+def _v2_n_l(conv) -> list[int]:
+    return [conv.lmax + 1 - m for m in range(conv.mmax + 1)]
+
+
+def _v2_block_rows(conv) -> list[int]:
+    n_l = _v2_n_l(conv)
+    return [n_l[0]] + [2 * n for n in n_l[1:]]
+
+
+def v2_mix_blocks(conv, blocks, edge_feat: Tensor) -> tuple[list[Tensor], Tensor | None]:
+    ci, co, n_l = conv.c_in, conv.c_out, _v2_n_l(conv)
+    rads = conv.radial(edge_feat).split([n * ci for n in n_l], dim=-1)
+    lead = blocks[0].shape[:-2]
+    y0 = conv.fc_m0(blocks[0].reshape(*lead, n_l[0] * ci) * rads[0])
+    extra = None
+    if conv.extra_m0_out:
+        y0, extra = y0.split([n_l[0] * co, conv.extra_m0_out], dim=-1)
+    outs = [y0.view(*lead, n_l[0], co)]
+    for m, fc in enumerate(conv.fc_m, start=1):
+        nl = n_l[m]
+        xm = blocks[m].reshape(*lead, 2, nl * ci) * rads[m].unsqueeze(-2)
+        w1, w2 = fc.weight.chunk(2, dim=0)
+        block = torch.cat([torch.cat([w1, -w2], 1), torch.cat([w2, w1], 1)], 0)
+        ym = xm.view(*lead, 2 * nl * ci) @ block.t()
+        outs.append(ym.view(*lead, 2 * nl, co))
+    return outs, extra
+
+
+def v2_so2_conv(
+    conv, x: Tensor, edge_vec: Tensor, edge_feat: Tensor
+) -> Tensor | tuple[Tensor, Tensor]:
+    """SO2Convolution.forward of 2026-12-22 (checks, kept rows of D from the blocks, mix)."""
+    _reference_check(conv, x, edge_vec, edge_feat)
+    d = v2_kept_rotation(conv.lmax, conv.mmax, edge_vec)[0]
+    blocks, extra = v2_mix_blocks(conv, (d @ x).split(_v2_block_rows(conv), dim=-2), edge_feat)
+    out = d.mT @ torch.cat(blocks, dim=-2)
+    return out if extra is None else (out, extra)
+
+
+def _v2_edge_frame_gate(gate, blocks, n_l, keep):
+    lmax = gate.lmax
+    x0, rest0 = blocks[0].split([1, lmax], dim=-2)
+    rest0 = rest0 * keep
+    pairs = [blocks[m].unflatten(-2, (2, n)) for m, n in enumerate(n_l) if m]
+    sq = rest0.square()
+    for m, pair in enumerate(pairs, start=1):
+        s = pair.square().sum(-3)
+        sq = sq + (s if m == 1 else torch.nn.functional.pad(s, (0, 0, m - 1, 0)))
+    norms = torch.sqrt(sq + gate.eps)
+    inv = torch.cat([x0, norms], dim=-2).flatten(-2)
+    g = torch.sigmoid(gate.gate(inv)).unflatten(-1, (lmax, gate.channels))
+    outs = [torch.cat([torch.nn.functional.silu(x0), rest0 * g], dim=-2)]
+    for m, pair in enumerate(pairs, start=1):
+        outs.append((pair * g[..., None, m - 1 :, :]).flatten(-3, -2))
+    return outs
+
+
+def v2_attention(
+    blk,
+    xyz_src: Tensor,
+    feat_src: Tensor,
+    xyz_dst: Tensor,
+    feat_dst: Tensor,
+    idx: Tensor | None = None,
+    cond: Tensor | None = None,
+) -> Tensor:
+    """GraphAttentionBlock.forward of 2026-12-22 on `blk`'s parameters (checks included)."""
+    _check_xyz("xyz_src", xyz_src)
+    _check_xyz("xyz_dst", xyz_dst)
+    check_sh_feature("feat_src", feat_src, blk.lmax, tuple(xyz_src.shape[:2]))
+    check_sh_feature("feat_dst", feat_dst, blk.lmax, tuple(xyz_dst.shape[:2]))
+    b, q = xyz_dst.shape[:2]
+    if idx is None:
+        idx, _ = knn(xyz_dst, xyz_src, blk.k)
+    edge_vec = gather_points(xyz_src, idx) - xyz_dst.unsqueeze(2).to(xyz_src.dtype)
+    edge_vec = edge_vec.to(feat_src.dtype)
+    edge_feat = blk.rbf(edge_vec.norm(dim=-1)).to(feat_src.dtype)
+    c1, c2 = blk.conv1, blk.conv2
+    d, degenerate = v2_kept_rotation(c1.lmax, c1.mmax, edge_vec)
+
+    hs, hd = blk.norm_src(feat_src), blk.norm_dst(feat_dst)
+    x0, *rest = (d @ gather_points(hs, idx)).split(_v2_block_rows(c1), dim=-2)
+    row0, x0_rest = x0.split([1, x0.shape[-2] - 1], dim=-2)
+    t = blk.dst_to_msg(hd[..., :1, :]).unsqueeze(2)
+    msg = [torch.cat([row0 + t, x0_rest], dim=-2), *rest]
+
+    hidden, alpha = v2_mix_blocks(c1, msg, edge_feat)
+    keep = (~degenerate).to(d.dtype)[..., None, None]
+    hidden = _v2_edge_frame_gate(blk.gate, hidden, _v2_n_l(c1), keep)
+    value, _ = v2_mix_blocks(c2, hidden, edge_feat)
+    alpha = blk.alpha_act(blk.alpha_norm(alpha.unflatten(-1, (blk.heads, -1))))
+    logits = (alpha * blk.alpha_dot).sum(-1)
+    attn = torch.softmax(logits, dim=2)
+    value = torch.cat(value, dim=-2)
+    bq, k, n_kept, m = b * q, d.shape[2], d.shape[3], d.shape[4]
+    c = value.shape[-1]
+    a = attn.repeat_interleave(c // blk.heads, dim=-1).unsqueeze(-2)
+    weighted = (value * a).view(bq, k * n_kept, c)
+    agg = (d.reshape(bq, k * n_kept, m).mT @ weighted).view(b, q, m, c)
+
+    x = (feat_dst if blk.skip is None else blk.skip(feat_dst)) + blk.proj(agg)
+    hidden = blk.ffn_in(blk.norm_ffn(x))
+    if blk.ffn_film is not None:
+        hidden = blk.ffn_film(hidden, cond[:, None, :])
+    return x + blk.ffn_out(blk.ffn_act(hidden))

@@ -245,3 +245,34 @@ def test_state_dict_layout_unchanged():
     conv2 = {k[6:]: s for k, s in sd.items() if k.startswith("conv2.")}
     assert conv2 == {**expected, "fc_m0.weight": (12, 12), "fc_m0.bias": (12,)}
     assert len(sd) == 38
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_matches_frozen_copy_of_2026_12_22(case):
+    """Today's block against the frozen copy of 2026-12-22 (tests/nn/_so2_reference.py,
+    v2_attention): output and gradients (inputs and every parameter) within 1e-6 relative in
+    float64; destinations among the sources give zero-length edges."""
+    from _so2_reference import v2_attention
+
+    lmax, mmax, c_src, c_dst, c_out, heads, k, ffn, cond_dim, dst = CASES[case]
+    torch.manual_seed(2)
+    blk = GraphAttentionBlock(
+        lmax, mmax, c_src, c_dst, c_out, heads=heads, k=k, r_max=2.0, ffn_activation=ffn,
+        cond_dim=cond_dim,
+    ).double()  # fmt: skip
+    xs, fs, xd, fd = _inputs(8, n=11, q=5, c_src=c_src, c_dst=c_dst, lmax=lmax)
+    if dst != "queries":
+        xd = xs[:, :5].clone() if dst == "subset" else xs.clone()
+        fd = fs[:, : xd.shape[1], :, :c_dst].clone() * 0.5
+    g = torch.Generator().manual_seed(3)
+    inputs = [t.requires_grad_(True) for t in (xs, fs, xd, fd)]
+    cond = torch.randn(2, cond_dim, generator=g, dtype=torch.float64) if cond_dim else None
+    weight = torch.randn(xd.shape[0], xd.shape[1], (lmax + 1) ** 2, c_out, generator=g).double()
+    results = []
+    for fn in (lambda *a: blk(*a, cond=cond), lambda *a: v2_attention(blk, *a, None, cond)):
+        out = fn(*inputs)
+        grads = torch.autograd.grad((out * weight).sum(), (*inputs, *blk.parameters()))
+        results.append((out, *grads))
+    assert any(bool((g_ != 0).any()) for g_ in results[0][1:])
+    for a, b in zip(*results, strict=True):
+        _rel_close(a, b, 1e-6)

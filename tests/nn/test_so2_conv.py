@@ -189,3 +189,29 @@ def test_matches_frozen_reference(lmax, mmax, extra, dtype):
     assert len(new_out) == (2 if extra else 1)
     for a, b in zip(new_out + new_grad, ref_out + ref_grad, strict=True):
         _rel_close(a, b, TOL[dtype])
+
+
+@pytest.mark.parametrize(("lmax", "mmax", "extra"), [(2, 1, 3), (2, 2, 0), (3, 2, 4)])
+def test_matches_frozen_copy_of_2026_12_22(lmax, mmax, extra):
+    """Today's layer against the frozen copy of 2026-12-22 (tests/nn/_so2_reference.py,
+    v2_so2_conv): outputs and gradients within 1e-6 relative in float64, a zero-length edge
+    included, the same parameters."""
+    from _so2_reference import v2_so2_conv
+
+    x, v, ef = _edges(10, e=30, lmax=lmax)  # edge 0 has length 0
+    for t in (x, v, ef):
+        t.requires_grad_(True)
+    torch.manual_seed(1)
+    conv = SO2Convolution(lmax, mmax, 4, 3, 5, extra_m0_out=extra).double()
+    g = torch.Generator().manual_seed(2)
+    weights = None
+    results = []
+    for fn in (lambda *a: conv(*a), lambda *a: v2_so2_conv(conv, *a)):
+        out = fn(x, v, ef)
+        outs = out if isinstance(out, tuple) else (out,)
+        if weights is None:
+            weights = [torch.randn(o.shape, generator=g, dtype=o.dtype) for o in outs]
+        loss = sum((o * w).sum() for o, w in zip(outs, weights, strict=True))
+        results.append((*outs, *torch.autograd.grad(loss, (x, v, ef, *conv.parameters()))))
+    for a, b in zip(*results, strict=True):
+        _rel_close(a, b, 1e-6)

@@ -10,8 +10,21 @@ Rows (forward only, `torch.no_grad`, median of `repeats` after a warm-up):
     for e3nn). For both e3nn rows the edge harmonics and e3nn's input layout are precomputed
     outside the timing (favourable to e3nn);
   - SH evaluation, Wigner-D (equimanip and e3nn), kNN and FPS at the policies' sizes.
+  - `so2_conv fwd+bwd`: the same convolution, forward and backward (input and parameter
+    gradients) of a random projection of its output;
+  - `matmul 1024x1024`: the matmul ceiling of this machine at the run's thread count.
 Ratios: e3nn time / so2_conv time. The acceptance floor is a ratio >= 5 against the
 like-for-like e3nn row (`e3nn_tp_unshared`: both convolutions condition on the edge length).
+
+FLOPs (`so2_conv_flops`, printed beside the so2_conv rows with GFLOP/s and the % of the
+ceiling): 2 per multiply-add of the matmuls the layer needs, the radial MLP (edge_dim -> 64 ->
+64 -> n_rad), the per-m mixing blocks (fc_m0 with its extra outputs, each m >= 1 block as its
+(2 n_m c_in) x (2 n_m c_out) real matrix) and the rotations into and out of the edge frame
+counted by the nonzero entries of the kept rows of D (block-diagonal: row (l, m) has 2l + 1).
+Not counted: the Wigner-D construction, elementwise work (SiLU, the radial scaling), the dense
+zeros the rotation matmul multiplies. Backward: input and weight gradients of every matmul,
+except the first radial layer's input (edge features need no gradient) and D (constant).
+The "per-m" percentage counts the mixing blocks alone (the count issue 32 quoted).
 """
 
 from __future__ import annotations
@@ -26,7 +39,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["Args", "format_table", "main", "run"]
+__all__ = ["Args", "format_table", "main", "matmul_ceiling", "run", "so2_conv_flops"]
 
 
 @dataclass(kw_only=True)
@@ -89,12 +102,50 @@ def _time_round_robin(fns: list[Callable[[], object]], repeats: list[int]) -> li
     return [1e3 * statistics.median(t) for t in times]
 
 
+def so2_conv_flops(conv, edges: int, backward: bool = False) -> dict[str, int]:
+    """FLOPs of `edges` edges of an SO2Convolution (see the module docstring for what counts):
+    {"radial", "mix", "rotation", "total"}; `backward=True` gives forward + backward."""
+    lin = [m for m in conv.radial if isinstance(m, torch.nn.Linear)]
+    radial_macs = [layer.in_features * layer.out_features for layer in lin]
+    mix_macs = conv.fc_m0.in_features * conv.fc_m0.out_features
+    mix_macs += sum(fc.in_features * 2 * fc.out_features for fc in conv.fc_m)  # [[W1,-W2],[W2,W1]]
+    order = [(l, 0) for l in range(conv.lmax + 1)]
+    for m in range(1, conv.mmax + 1):
+        order += [(l, s * m) for s in (1, -1) for l in range(m, conv.lmax + 1)]
+    d_nonzeros = sum(2 * l + 1 for l, _ in order)  # kept rows of the block-diagonal D
+    rot_macs = d_nonzeros * (conv.c_in + conv.c_out)  # D x (in) and D^T y (out)
+    if backward:  # + input and weight gradients; the first layer's input and D need none
+        radial = sum(radial_macs) + radial_macs[0] + 2 * sum(radial_macs[1:])
+        mix, rot = 3 * mix_macs, 2 * rot_macs
+    else:
+        radial, mix, rot = sum(radial_macs), mix_macs, rot_macs
+    out = {"radial": 2 * radial * edges, "mix": 2 * mix * edges, "rotation": 2 * rot * edges}
+    out["total"] = sum(out.values())
+    return out
+
+
+def matmul_ceiling(n: int = 1024, repeats: int = 5) -> float:
+    """GFLOP/s of an n x n float32 matmul at torch's current thread count (median of repeats)."""
+    gen = torch.Generator().manual_seed(0)
+    a, b = torch.randn(n, n, generator=gen), torch.randn(n, n, generator=gen)
+    a @ b  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(times) / 1e9
+
+
 def _machine() -> str:
     return (
         f"{platform.machine()} {platform.processor() or platform.system()}, "
         f"{os.cpu_count()} CPU cores visible, torch {torch.__version__} "
         f"({torch.get_num_threads()} threads), no GPU"
     )
+
+
+_MM: list[torch.Tensor] = []  # the ceiling row's operands (set in _run)
 
 
 def _e3nn_layout(x: torch.Tensor, lmax: int) -> torch.Tensor:
@@ -138,13 +189,29 @@ def _run(args: Args) -> dict:
         reps.append(repeats)
 
     edges = f"{args.points}x{args.k} edges, lmax {lmax}, {c} ch"
+    convs: dict[str, tuple] = {}  # row name -> (conv, backward) for the FLOP columns
+    conv = SO2Convolution(lmax, args.mmax, c, c, n_rbf)
+    x_grad = x.clone().requires_grad_(True)
+    proj = torch.randn(x.shape, generator=gen)
+
+    def conv_train(cv) -> None:
+        (cv(x_grad, vec, rbf) * proj).sum().backward()
+        cv.zero_grad(set_to_none=True)
+        x_grad.grad = None
+
     with torch.no_grad():
-        conv = SO2Convolution(lmax, args.mmax, c, c, n_rbf)
         add(f"so2_conv (mmax {args.mmax})", lambda: conv(x, vec, rbf), edges)
+        convs[f"so2_conv (mmax {args.mmax})"] = (conv, False)
         if args.mmax != lmax:
             conv_full = SO2Convolution(lmax, lmax, c, c, n_rbf)
             add(f"so2_conv (mmax {lmax})", lambda: conv_full(x, vec, rbf), edges)
-
+            convs[f"so2_conv (mmax {lmax})"] = (conv_full, False)
+    name = f"so2_conv fwd+bwd (mmax {args.mmax})"
+    add(name, lambda: torch.enable_grad()(conv_train)(conv), edges)
+    convs[name] = (conv, True)
+    add("matmul 1024x1024", lambda: _MM[0] @ _MM[1], "float32")
+    _MM[:] = [torch.randn(1024, 1024, generator=gen), torch.randn(1024, 1024, generator=gen)]
+    with torch.no_grad():
         irreps = o3.Irreps([(c, (l, (-1) ** l)) for l in range(lmax + 1)])
         irreps_sh = o3.Irreps.spherical_harmonics(lmax)
         x_e3nn = _e3nn_layout(x, lmax)
@@ -193,6 +260,18 @@ def _run(args: Args) -> dict:
         for row, ms in zip(rows, _time_round_robin(fns, reps)):
             row["ms"] = ms
     ms = {r["name"]: r["ms"] for r in rows}
+    ceiling = 2 * 1024**3 / (ms["matmul 1024x1024"] * 1e-3) / 1e9  # GFLOP/s
+    flops = {}
+    for name, (cv, backward) in convs.items():
+        count = so2_conv_flops(cv, e, backward=backward)
+        gflops = count["total"] / (ms[name] * 1e-3) / 1e9
+        per_m = count["mix"] / (ms[name] * 1e-3) / 1e9
+        flops[name] = {
+            **count,
+            "gflops": gflops,
+            "pct_of_ceiling": 100 * gflops / ceiling,
+            "pct_of_ceiling_per_m": 100 * per_m / ceiling,
+        }
     t_so2 = ms[f"so2_conv (mmax {args.mmax})"]
     t_u, t_s = ms["e3nn_tp_unshared (+radial MLP)"], ms["e3nn_tp_shared"]
 
@@ -208,6 +287,12 @@ def _run(args: Args) -> dict:
             "repeats": args.repeats,
         },
         "rows": rows,
+        "ceiling": {
+            "name": "matmul 1024x1024",
+            "gflops": ceiling,
+            "threads": torch.get_num_threads(),
+        },
+        "flops": flops,
         "ratios": {
             "e3nn_tp_unshared / so2_conv": t_u / t_so2,
             "e3nn_tp_shared / so2_conv": t_s / t_so2,
@@ -219,6 +304,18 @@ def format_table(res: dict) -> str:
     """The human-readable table of a `run` result."""
     lines = [f"equimanip bench ops  ({res['machine']})", f"{'op':<32} {'median ms':>10}  size"]
     lines += [f"{r['name']:<32} {r['ms']:>10.2f}  {r['size']}" for r in res["rows"]]
+    ceil = res["ceiling"]
+    lines.append(
+        f"matmul ceiling ({ceil['name']}, {ceil['threads']} thread(s)): "
+        f"{ceil['gflops']:.1f} GFLOP/s"
+    )
+    for name, f in res["flops"].items():
+        lines.append(
+            f"{name}: {f['total'] / 1e6:.1f} MFLOP assumed (radial {f['radial'] / 1e6:.1f}, "
+            f"per-m blocks {f['mix'] / 1e6:.1f}, rotations {f['rotation'] / 1e6:.1f}), "
+            f"{f['gflops']:.1f} GFLOP/s = {f['pct_of_ceiling']:.0f}% of ceiling "
+            f"(per-m blocks alone {f['pct_of_ceiling_per_m']:.0f}%)"
+        )
     lines += [f"ratio {name}: {v:.1f}x" for name, v in res["ratios"].items()]
     return "\n".join(lines)
 
