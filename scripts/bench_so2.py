@@ -3,10 +3,11 @@
     OMP_NUM_THREADS=1 .venv/bin/python scripts/bench_so2.py [--family e3flow|equact|all]
         [--repeats 9] [--clock thread|wall] [--policy] [--profile equact.stem]
 
-"old" is the frozen copy of the layers as they were before the CPU speed-up
-(tests/nn/_so2_reference.py: input checks in every convolution, four per-edge rotations per
-block, the aggregation as an einsum), run on the same modules' parameters; "new" is the layer
-itself. Each size times old and new alternately (forward under no_grad, then forward + backward
+"old" is the frozen copy of the layers as they were on 2026-12-22 (tests/nn/_so2_reference.py,
+`v2_attention` / `v2_so2_conv`: the block in each edge's frame, autograd through the per-m
+blocks; the copy from before the first CPU speed-up, `reference_attention`, stays there for the
+parity tests), run on the same modules' parameters; "new" is the layer itself. Each size times
+old and new alternately (forward under no_grad, then forward + backward
 of a random projection of the output), one torch thread, and prints the median of `--repeats`
 rounds and the ratio old / new. The default clock is this thread's CPU time, which a machine
 loaded by other processes disturbs less than wall time. Every size first checks that old and

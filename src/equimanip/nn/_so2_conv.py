@@ -157,12 +157,6 @@ class SO2Convolution(nn.Module):
             n = 2 * l + 1
             index[r, l * l : (l + 1) ** 2] = start[l] + (l + m) * n + torch.arange(n)
         self.register_buffer("wigner_index", index.flatten(), persistent=False)  # (K M,)
-        # the same gather as a 0/1 matrix (blocks, K M): one 1 per column, so the matmul is
-        # exact, and cheaper than an index_select along the last dimension
-        select = torch.zeros(start[-1], index.numel())
-        cols = index.flatten() < start[-1]
-        select[index.flatten()[cols], torch.arange(index.numel())[cols]] = 1.0
-        self.register_buffer("wigner_select", select, persistent=False)
 
         n0 = self.n_l[0]
         self.fc_m0 = nn.Linear(n0 * c_in, n0 * c_out + extra_m0_out)
@@ -219,7 +213,8 @@ class SO2Convolution(nn.Module):
         keep = (~degenerate).to(rotation.dtype).unsqueeze(-1)  # (..., E, 1): l >= 1 passes
         blocks = wigner_D_blocks(self.lmax, rotation)
         flat = [b.flatten(-2) if l == 0 else b.flatten(-2) * keep for l, b in enumerate(blocks)]
-        d = torch.cat(flat, dim=-1) @ self.wigner_select.to(rotation.dtype)
+        flat.append(rotation.new_zeros(*rotation.shape[:-2], 1))
+        d = torch.cat(flat, dim=-1).index_select(-1, self.wigner_index)
         return d.unflatten(-1, (self.n_kept, (self.lmax + 1) ** 2)), degenerate
 
     def mix(self, x: Tensor, edge_feat: Tensor) -> tuple[Tensor, Tensor | None]:
