@@ -5,6 +5,7 @@ import torch
 from _policy_helpers import random_world_batch
 
 from equimanip.policies import load_policy, make_policy, save_policy
+from equimanip.policies.components.canon import canonicalize, decanonicalize
 from equimanip.policies.equibot import (
     ACTION_COMPONENTS,
     AGENT_POS_COMPONENTS,
@@ -13,7 +14,6 @@ from equimanip.policies.equibot import (
     VecConditionalUnet1d,
     equibot_preset,
 )
-from equimanip.policies.equibot.canon import canonicalize, decanonicalize
 from equimanip.testing import (
     Action,
     AgentPos,

@@ -1,11 +1,13 @@
 """Diffusion Policy: observation encoder -> global condition -> conditional 1-D U-Net denoiser
-of the normalized action chunk (DDPM, epsilon prediction).
+of the normalized action chunk (DDPM, epsilon prediction): the shared
+``components.chunk_diffusion`` network under Diffusion Policy's configuration.
 
 ==================== ============================== =========================================
 input                shape                          frame / units
 ==================== ============================== =========================================
 obs/agent_pos        (b, n_obs_steps, 13)           world, metres (+ rotation, opening)
 obs/point_cloud      (b, n_obs_steps, n, 3[+3])     world, metres (only if in obs_keys)
+obs/wrist_rgb        (b, n_obs_steps, H, W, 3)      uint8 (only if in obs_keys)
 action (training)    (b, horizon, 10)               world: position, 6-D rotation, finger
 ==================== ============================== =========================================
 
@@ -15,41 +17,11 @@ re-orthonormalized (use ``rotation_6d_to_matrix``).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-
-import torch
-from torch import Tensor
-
-from ..base import Policy
-from ..components import DiffusionHead, ObservationEncoder
+from ..components.chunk_diffusion import ChunkDiffusionPolicy
 from .config import DPConfig
 
 __all__ = ["DPPolicy"]
 
 
-class DPPolicy(Policy):
+class DPPolicy(ChunkDiffusionPolicy):
     config_class = DPConfig
-    dataset_kind = "sequence"
-
-    def __init__(self, config: DPConfig) -> None:
-        super().__init__(config)
-        self.encoder = ObservationEncoder(
-            config.obs_keys, config.n_obs_steps, config.encoder, point_dim=config.point_dim
-        )
-        self.head = DiffusionHead(
-            config.action_dim, self.encoder.out_dim, config.unet, config.scheduler
-        )
-
-    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        obs = self.prepare_obs(batch)
-        action = self.prepare_action(batch)  # (b, h, 10) normalized
-        cond = self.encoder(obs)  # (b, t * c)
-        return self.head.loss(action, cond)
-
-    @torch.no_grad()
-    def predict_action(
-        self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None
-    ) -> Tensor:
-        cond = self.encoder(self.prepare_obs(obs))
-        action = self.head.sample(cond, self.config.horizon, generator=generator)
-        return self.normalizer.unnormalize("action", action)  # (b, h, 10) world

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ..components import ObsEncoderConfig, SchedulerConfig, UNetConfig
-from ..dp.config import DPConfig
+from ..components.chunk_diffusion import ChunkDiffusionConfig
 
 __all__ = ["DP3Config"]
 
@@ -33,7 +33,7 @@ def _dp3_scheduler() -> SchedulerConfig:
 
 
 @dataclass(kw_only=True)
-class DP3Config(DPConfig):
+class DP3Config(ChunkDiffusionConfig):
     """``dp3``: point cloud + proprio, DDIM 10 steps, predicts the clean sample. Diffusion
     Policy's config with DP3's defaults, window 2 / 4 / 3 included (``tiny`` / ``cpu`` presets
     and the horizon check are inherited).

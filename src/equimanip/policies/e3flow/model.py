@@ -50,14 +50,14 @@ from ..components import (
     ImageEncoder,
     SinusoidalEmbedding,
 )
-from ..equibot.canon import (
+from ..components.canon import (
     ACTION_COMPONENTS,
     AGENT_POS_COMPONENTS,
     canonicalize,
     decanonicalize,
     normalizer_layout,
 )
-from ..equibot.encoder import check_finite, check_point_cloud
+from ..components.inputs import check_finite, check_point_cloud
 from .config import GRIPPER_AXES, E3FlowConfig, SDPConfig, SphericalPolicyConfig
 from .encoder import SHPointEncoder, pack_sh
 from .unet import SHConditionalUnet1d

@@ -45,8 +45,8 @@ from ...nn import (
     subset_indices,
 )
 from ..base import Policy, register_policy
+from ..components.inputs import check_finite, check_point_cloud
 from ..components.language import build_language
-from ..equibot.encoder import check_finite, check_point_cloud
 from ..keyframe_controller import KeyframeController
 from .colour_swaps import ColourSwaps, closed_vocabulary
 from .config import EquActConfig

@@ -1,6 +1,6 @@
 """EquiBot: SIM(3)-equivariant diffusion policy (Yang et al., CoRL 2024). See docs/equibot.md."""
 
-from .canon import ACTION_COMPONENTS, AGENT_POS_COMPONENTS, Component
+from ..components.canon import ACTION_COMPONENTS, AGENT_POS_COMPONENTS, Component
 from .config import PRESETS, EquiBotConfig, equibot_preset
 from .encoder import EncoderOutput, SIM3Encoder
 from .model import EquiBotPolicy

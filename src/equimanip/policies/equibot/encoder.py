@@ -63,25 +63,17 @@ from ...nn._vector_neurons import (
     VNMeanPool,
     vn_dot,
 )
+from ..components.inputs import check_point_cloud
 
 __all__ = [
     "EncoderOutput",
     "GROUPS",
     "POOLINGS",
     "SIM3Encoder",
-    "check_finite",
-    "check_point_cloud",
 ]
 
 POOLINGS = ("mean", "max")
 GROUPS = ("sim3", "se3")
-
-# A cloud is degenerate when its mean distance to its centroid is at most the rounding noise of
-# its own coordinates (this many units in the last place of the largest coordinate, in the dtype
-# the caller gave), or below 1e-9 m: its scale cannot be inverted. Relative to the cloud's
-# precision, not to its distance from the origin: in float64 a 1 mm cloud 1 km away is fine.
-_ULPS_DEGENERATE = 16
-_ABS_DEGENERATE = 1e-9
 
 
 @dataclass
@@ -90,61 +82,6 @@ class EncoderOutput:
     scale: Tensor  # (b,) dimensionless (mean spread / ref_size), float64
     equivariant: Tensor  # (b, c, 3) rotates with the scene
     invariant: Tensor  # (b, 3 c)
-
-
-def check_finite(x: Tensor, key: str) -> None:
-    """ValueError naming batch key ``key`` if ``x`` holds NaN or inf; skipped while
-    ``torch.compile`` traces (a data-dependent branch would break the graph)."""
-    if torch.compiler.is_compiling():
-        return
-    if bool(torch.isnan(x).any()):
-        raise ValueError(f"NaN in batch key {key!r}")
-    if bool(torch.isinf(x).any()):
-        raise ValueError(f"inf in batch key {key!r}")
-
-
-def check_point_cloud(points: Tensor, k: int, name: str = "point_cloud") -> tuple[Tensor, Tensor]:
-    """Validate ``(b, n, 3)`` points; return their centroid ``(b, 3)`` and mean spread ``(b,)``,
-    both computed and returned in float64 (world coordinates far from the origin keep their
-    precision; the network sees them only after centring).
-
-    ValueError (naming ``name`` and the value) on a wrong shape, NaN/inf, fewer than ``k + 1``
-    points, or a degenerate cloud whose spread is within the rounding noise of its coordinates
-    (all points identical, or a float32 cloud too small for its distance from the origin).
-    """
-    if not isinstance(points, Tensor) or points.ndim != 3 or points.shape[-1] != 3:
-        shape = tuple(points.shape) if isinstance(points, Tensor) else type(points).__name__
-        raise ValueError(f"{name} must be (b, n, 3) xyz, got {shape}")
-    if not points.is_floating_point():
-        raise ValueError(f"{name} must be a float tensor, got dtype {points.dtype}")
-    n = points.shape[1]
-    if n < k + 1:
-        raise ValueError(f"{name} has n={n} points, fewer than k + 1 = {k + 1} (k={k} neighbours)")
-    check_finite(points, name)
-    given = points.dtype
-    eps = torch.finfo(given).eps  # the precision the caller's coordinates carry
-    points = points.to(torch.float64)
-    centroid = points.mean(dim=1)  # (b, 3)
-    spread = (points - centroid[:, None]).norm(dim=-1).mean(dim=1)  # (b,)
-    if torch.compiler.is_compiling():  # as check_finite: no data-dependent branch in the graph
-        return centroid, spread
-    noise = _ULPS_DEGENERATE * eps * points.abs().amax(dim=(1, 2))  # (b,)
-    floor = torch.clamp_min(noise, _ABS_DEGENERATE)
-    bad = spread <= floor
-    if bool(bad.any()):
-        i = int(bad.nonzero()[0, 0])
-        hint = (
-            " (all points identical?)"
-            if float(spread[i]) <= _ABS_DEGENERATE
-            else f"; its {str(given).replace('torch.', '')} coordinates reach "
-            f"{float(points[i].abs().max()):.3g} m, so it is within their rounding noise "
-            "(pass float64 coordinates)"
-        )
-        raise ValueError(
-            f"{name}[{i}] is degenerate: mean distance to its centroid is {float(spread[i]):.3g}"
-            f"{hint}, so its scale cannot be normalised"
-        )
-    return centroid, spread
 
 
 class SIM3Encoder(nn.Module):

@@ -34,7 +34,7 @@ from ...geometry import rotation_6d_to_matrix
 from ...nn import VNInvariant, evenly_spaced
 from ..base import Policy, register_policy
 from ..components import DiffusionSampler, SinusoidalEmbedding
-from .canon import (
+from ..components.canon import (
     ACTION_COMPONENTS,
     AGENT_POS_COMPONENTS,
     canonicalize,
@@ -42,8 +42,9 @@ from .canon import (
     normalizer_layout,
     vectors_of_kind,
 )
+from ..components.inputs import check_finite, check_point_cloud
 from .config import EquiBotConfig
-from .encoder import SIM3Encoder, check_finite, check_point_cloud
+from .encoder import SIM3Encoder
 from .unet import VecConditionalUnet1d
 
 __all__ = ["EquiBotPolicy"]
