@@ -332,3 +332,103 @@ def test_nan_in_foreign_data_named(tmp_path):
     with pytest.raises(ValueError, match=r"data/agent_pos holds NaN at episode 1, step 1"):
         dataset_import.main(args)
     assert not (tmp_path / "s.zarr").exists()
+
+
+def _language_columns(n: int, ep: np.ndarray):
+    """LeRobot 0.6's language columns (lerobot/datasets/language.py): per frame a list of
+    {role, content, style, timestamp, camera, tool_calls} rows (events: no timestamp)."""
+    persistent_row = pa.struct(
+        [
+            pa.field("role", pa.string(), nullable=False),
+            pa.field("content", pa.string()),
+            pa.field("style", pa.string()),
+            pa.field("timestamp", pa.float32(), nullable=False),
+            pa.field("camera", pa.string()),
+            pa.field("tool_calls", pa.list_(pa.string())),
+        ]
+    )
+    event_row = pa.struct([f for f in persistent_row if f.name != "timestamp"])
+    persistent = [
+        [
+            {
+                "role": "assistant",
+                "content": f"subtask {int(e)}",
+                "style": "subtask",
+                "timestamp": 0.0,
+                "camera": None,
+                "tool_calls": None,
+            }
+        ]
+        for e in ep
+    ]
+    events = [[] for _ in range(n)]
+    events[2] = [
+        {
+            "role": "user",
+            "content": "stop",
+            "style": "interjection",
+            "camera": None,
+            "tool_calls": None,
+        }
+    ]
+    return pa.array(persistent, pa.list_(persistent_row)), pa.array(events, pa.list_(event_row))
+
+
+def _add_columns(root, columns: dict, features: dict) -> None:
+    data = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(data)
+    for name, column in columns.items():
+        table = table.append_column(name, column)
+    pq.write_table(table, data)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"].update(features)
+    (root / "meta/info.json").write_text(json.dumps(info))
+
+
+def test_language_and_other_non_numeric_columns(tmp_path):
+    """LeRobot 0.6's language columns and a text column are skipped with a note (the task is
+    the instruction); without meta/tasks.parquet a per-episode text column is the instruction.
+    Before, the import failed with TypeError: data type 'language' not understood."""
+    root = tmp_path / "lr"
+    state, action, _ = _foreign(root)
+    ep = np.repeat([0, 1], [5, 4])
+    persistent, events = _language_columns(len(ep), ep)
+    prompt = pa.array(["open the drawer" if e == 0 else "close the drawer" for e in ep])
+    _add_columns(
+        root,
+        {
+            "language_persistent": persistent,
+            "language_events": events,
+            "prompt": prompt,
+            "observation.meta": pa.array([json.dumps({"e": int(e)}) for e in ep]),
+        },
+        {
+            "language_persistent": {"dtype": "language", "shape": [1], "names": None},
+            "language_events": {"dtype": "language", "shape": [1], "names": None},
+            "prompt": {"dtype": "string", "shape": [1], "names": None},
+            "observation.meta": {"dtype": "json", "shape": [1], "names": None},
+        },
+    )
+    notes: list[str] = []
+    episodes, meta = read_lerobot(root, notes=notes)
+    assert sorted(episodes[0]) == ["action", "agent_pos", "top_rgb"]
+    np.testing.assert_array_equal(np.concatenate([e["action"] for e in episodes]), action)
+    assert meta["instructions"] == ["push the block", "pull the block"]  # the tasks
+    text = "\n".join(notes)
+    assert "'language_persistent' (dtype 'language'" in text
+    assert "'language_events' (dtype 'language'" in text
+    assert "'observation.meta' (dtype 'json') is not imported" in text
+    assert "text feature 'prompt' is not imported: the episodes' tasks" in text
+
+    (root / "meta/tasks.parquet").unlink()  # no tasks: the per-episode text is the instruction
+    notes = []
+    episodes, meta = read_lerobot(root, notes=notes)
+    assert meta["instructions"] == ["open the drawer", "close the drawer"]
+    assert "text feature 'prompt' is each episode's instruction" in notes
+
+    with pytest.raises(ValueError, match=r"'language_events' has dtype 'language', not numbers"):
+        read_lerobot(root, rename={"language_events": "events"})
+
+    out = tmp_path / "s.zarr"  # the command prints the notes and writes the store
+    assert dataset_import.main(ImportLeRobot(src=root, out=out)) == 0
+    assert ReplayStore.open(out).instructions == ["open the drawer", "close the drawer"]

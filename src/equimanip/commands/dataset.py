@@ -139,12 +139,16 @@ def run_import(args: ImportLeRobot | ImportRobomimic | ImportZarr) -> int:
         from equimanip.data.lerobot import read_lerobot
 
         where = f"LeRobot dataset {str(args.src)!r}"
+        notes: list[str] = []
         episodes, meta = read_lerobot(
             args.src,
             rename=parse_renames(args.rename),
             drop=args.drop,
             gravity=parse_gravity(args.gravity),
+            notes=notes,
         )
+        for note in notes:
+            print(f"import: note: {note}", file=sys.stderr)
         out = write_imported(args.out, episodes, meta, source=where, overwrite=args.overwrite)
     elif isinstance(args, ImportRobomimic):
         from equimanip.data.robomimic import read_robomimic

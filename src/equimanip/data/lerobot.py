@@ -521,6 +521,7 @@ def read_lerobot(
     rename: Mapping[str, str] | None = None,
     drop: Iterable[str] = (),
     gravity: np.ndarray | None = None,
+    notes: list[str] | None = None,
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
     """Read a LeRobot v3 dataset directory into ``(episodes, meta)`` for :func:`write_store`.
 
@@ -528,6 +529,13 @@ def read_lerobot(
         rename: ``{feature: store key}`` overriding the default mapping (module docstring).
         drop: features to leave out (e.g. mp4 video cameras, which are not decoded).
         gravity: a constant unit gravity direction (3,) added as the ``gravity`` key.
+        notes: if given, a line is appended for each feature not imported because it holds no
+            numbers (LeRobot 0.6's ``language`` annotations, audio, a text feature not used as
+            the instructions), and for a text feature used as the instructions.
+
+    Text features (dtype ``string``) are instructions where the dataset has no
+    ``meta/tasks.parquet`` and the text is one string per episode; other non-numeric features
+    are skipped with a note.
 
     A dataset that :func:`export_lerobot` wrote (it has ``meta/equimanip.json``) comes back
     exactly: keys, dtypes, shapes, instructions, keyframes and attrs. Raises ValueError naming
@@ -548,6 +556,9 @@ def read_lerobot(
             )
     ours = _read_ours(root, where)
     plan = _import_plan(features, ours, rename, drop, where)  # feature -> (key, dtype, shape)
+    notes = [] if notes is None else notes
+    text, skipped = _non_numeric(features, plan, ours, rename, drop, where)
+    notes.extend(skipped)
     columns = [*plan, "episode_index", "frame_index", "index", "task_index"]
     frames = _read_frames(pa, pq, root, columns, plan, where)
     order = np.argsort(frames["index"], kind="stable")
@@ -571,6 +582,14 @@ def read_lerobot(
     instructions = None
     if ours is None or ours.get("instructions", True):
         instructions = _instructions(pa, pq, root, frames["task_index"], ids, bounds, where)
+    if instructions is None and text:
+        instructions = _text_instructions(pq, root, text, bounds, ids, where, notes)
+    else:
+        notes.extend(
+            f"text feature {f!r} is not imported: the episodes' tasks (meta/tasks.parquet) are "
+            "their instructions"
+            for f in text
+        )
     episodes = [
         {key: frames[feature][a:b] for feature, (key, _, _) in plan.items()} for a, b in bounds
     ]
@@ -656,14 +675,15 @@ def _import_plan(features, ours, rename, drop, where) -> dict[str, tuple[str, st
         for feature, ft in features.items():
             if feature in _DEFAULT or feature in drop:
                 continue
-            if ft["dtype"] in ("string", "str"):
-                continue  # language columns: the task string is the instruction
-            dtype = "uint8" if ft["dtype"] == "image" else ft["dtype"]
+            kind = str(ft["dtype"])
+            if kind in _TEXT or kind in _SKIPPED or not _numeric(kind) and kind not in _ARRAYS:
+                continue  # text and other non-numeric columns: see _non_numeric
+            dtype = "uint8" if kind == "image" else kind
             plan[feature] = (rename.get(feature, _default_key(feature)), dtype, tuple(ft["shape"]))
     for feature in plan:
-        if features[feature]["dtype"] in ("video", "audio"):
+        if features[feature]["dtype"] == "video":
             raise ValueError(
-                f"{where}: feature {feature!r} is stored as {features[feature]['dtype']} (mp4 "
+                f"{where}: feature {feature!r} is stored as video (mp4 "
                 "files), which equimanip does not decode: leave it out with --drop "
                 f"{feature}, or convert it to image frames first"
             )
@@ -674,6 +694,80 @@ def _import_plan(features, ours, rename, drop, where) -> dict[str, tuple[str, st
     if not plan:
         raise ValueError(f"{where}: no feature left to import")
     return plan
+
+
+_TEXT = ("string", "str")  # one string per frame: an instruction if constant per episode
+_SKIPPED = ("language", "audio")  # LeRobot 0.6's language rows (role/content/style...), audio
+_ARRAYS = ("image", "video")
+
+
+def _numeric(kind: str) -> bool:
+    try:
+        return np.dtype(kind).kind in "biuf"
+    except TypeError:
+        return False
+
+
+def _non_numeric(features, plan, ours, rename, drop, where) -> tuple[list[str], list[str]]:
+    """The text features (read as strings, for instructions) and a note for each feature that is
+    not imported because it holds no numbers (language annotations, audio, unknown dtypes)."""
+    text, notes = [], []
+    if ours is not None:
+        return text, notes
+    for feature, ft in features.items():
+        if feature in _DEFAULT or feature in drop or feature in plan:
+            continue
+        kind = str(ft["dtype"])
+        if feature in rename:
+            raise ValueError(
+                f"{where}: feature {feature!r} has dtype {kind!r}, not numbers: it cannot be "
+                f"imported as store key {rename[feature]!r}"
+            )
+        if kind in _TEXT:
+            text.append(feature)
+        elif kind == "language":
+            notes.append(
+                f"feature {feature!r} (dtype 'language': LeRobot's language annotations, rows of "
+                "role / content / style per frame) is not imported: a store holds one "
+                "instruction per episode, its task (meta/tasks.parquet)"
+            )
+        else:
+            notes.append(
+                f"feature {feature!r} (dtype {kind!r}) is not imported: equimanip stores numbers "
+                "and images only"
+            )
+    return text, notes
+
+
+def _read_text(pq, root: Path, feature: str, where: str) -> np.ndarray:
+    """A text feature's strings in index order, (frames,) object."""
+    parts, index = [], []
+    for f in sorted((root / "data").glob("*/*.parquet")):
+        t = pq.read_table(str(f), columns=[feature, "index"])
+        parts.extend(t.column(feature).to_pylist())
+        index.append(t.column("index").to_numpy())
+    order = np.argsort(np.concatenate(index), kind="stable")
+    return np.asarray(parts, dtype=object)[order]
+
+
+def _text_instructions(pq, root, text, bounds, ids, where, notes) -> list[str] | None:
+    """Instructions from the first text feature that holds one string per episode; a note for
+    each text feature not used."""
+    chosen = None
+    for feature in text:
+        values = _read_text(pq, root, feature, where)
+        per_episode = [set(values[a:b].tolist()) for a, b in bounds]
+        if chosen is None and all(len(s) == 1 and None not in s for s in per_episode):
+            chosen = [str(next(iter(s))) for s in per_episode]
+            notes.append(f"text feature {feature!r} is each episode's instruction")
+            continue
+        why = (
+            "another text feature gives the instructions"
+            if chosen is not None
+            else "its text changes within an episode (a store holds one instruction per episode)"
+        )
+        notes.append(f"text feature {feature!r} is not imported: {why}")
+    return chosen
 
 
 def _read_frames(pa, pq, root: Path, columns, plan, where) -> dict[str, np.ndarray]:
