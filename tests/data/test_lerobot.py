@@ -432,3 +432,67 @@ def test_language_and_other_non_numeric_columns(tmp_path):
     out = tmp_path / "s.zarr"  # the command prints the notes and writes the store
     assert dataset_import.main(ImportLeRobot(src=root, out=out)) == 0
     assert ReplayStore.open(out).instructions == ["open the drawer", "close the drawer"]
+
+
+def _reference_stats(x: np.ndarray, image: bool) -> dict[str, np.ndarray]:
+    """float64 numpy, in the shapes of LeRobot's compute_episode_stats (lerobot >= 0.4.4): all
+    axes but the last reduced; images per channel in [0, 1] as (3, 1, 1)."""
+    x = np.asarray(x, dtype=np.float64)
+    if image:
+        v, shape = x.reshape(-1, x.shape[-1]) / 255.0, (x.shape[-1], 1, 1)
+    else:
+        v = x.reshape(len(x), 1) if x.ndim == 1 else x.reshape(-1, x.shape[-1])
+        shape = (v.shape[1],)
+    out = {
+        "min": v.min(0),
+        "max": v.max(0),
+        "mean": v.mean(0),
+        "std": v.std(0),
+        "count": np.array([len(x)]),
+    }
+    for q in (1, 10, 50, 90, 99):
+        out[f"q{q:02d}"] = np.quantile(v, q / 100, axis=0)
+    return {k: (val if k == "count" else val.reshape(shape)) for k, val in out.items()}
+
+
+def test_stats_as_current_lerobot_computes_them(exported):
+    """meta/stats.json and the episodes' stats/* columns: LeRobot >= 0.4.4's shapes ((6,) for
+    a (16, 6) point cloud, not per point) and the quantiles q01 ... q99 that quantile
+    normalisation needs, equal to a float64 recomputation."""
+    store, out = exported
+    stats = json.loads((out / "meta/stats.json").read_text())
+    info = json.loads((out / "meta/info.json").read_text())
+    assert set(stats) == set(info["features"])
+    keys = {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
+    shapes = {
+        "observation.point_cloud": (6,),
+        "observation.point_rgb": (3,),
+        "observation.state": (13,),
+        "action": (10,),
+        "observation.images.wrist": (3, 1, 1),
+        "index": (1,),
+    }
+    for feature, shape in shapes.items():
+        assert set(stats[feature]) == keys, feature
+        assert np.asarray(stats[feature]["q01"]).shape == shape, feature
+    eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    ends = store.episode_ends
+    for key, feature in [
+        ("point_cloud", "observation.point_cloud"),
+        ("agent_pos", "observation.state"),
+        ("action", "action"),
+        ("wrist_rgb", "observation.images.wrist"),
+        ("state", "observation.environment_state"),
+    ]:
+        image = feature.startswith("observation.images.")
+        ref = _reference_stats(store[key], image)
+        for name, value in ref.items():
+            np.testing.assert_allclose(
+                stats[feature][name], value, rtol=1e-12, atol=1e-12, err_msg=f"{feature} {name}"
+            )
+        ep = _reference_stats(store[key][ends[0] : ends[1]], image)  # episode 1
+        for name, value in ep.items():
+            got = np.asarray(eps[f"stats/{feature}/{name}"][1], dtype=np.float64)
+            np.testing.assert_allclose(got, value, rtol=1e-12, atol=1e-12, err_msg=feature)
+    np.testing.assert_allclose(stats["index"]["q50"], [17.5])
+    assert stats["index"]["count"] == [36]

@@ -11,7 +11,8 @@ Layout written, as LeRobot's own reader (``LeRobotDatasetMetadata`` / ``LeRobotD
                          data_path "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
                          video_path null (no video feature), features {name: {dtype, shape, names}}
                          (ours first, then timestamp, frame_index, episode_index, index, task_index)
-      meta/stats.json    {feature: {min, max, mean, std, count}} over every frame
+      meta/stats.json    {feature: {min, max, mean, std, count, q01, q10, q50, q90, q99}} over
+                         every frame (:func:`feature_stats`)
       meta/tasks.parquet one row per distinct task string: column task_index, the strings as the
                          pandas index "task" (what ``pd.read_parquet`` gives LeRobot)
       meta/episodes/chunk-000/file-000.parquet
@@ -44,9 +45,13 @@ Choices where the format leaves one open (each following what LeRobot's reader d
 - N-D features (point clouds (N, C)) are nested fixed-size lists; ``datasets`` casts them to the
   ``Array2D`` that LeRobot's ``get_hf_features_from_features`` declares for a 2-D shape. 1-D
   features are fixed-size lists (its ``Sequence(length=n)``), shape-(1,) features plain scalars.
-- Stats follow LeRobot's ``compute_stats``: min, max, mean, std (population) and count per
-  feature, reduced over frames only (so a point cloud's stats are (N, C)); image stats per
-  channel in [0, 1] with shape (3, 1, 1). The quantiles newer LeRobot versions add are not written.
+- Stats follow the ``compute_stats`` of LeRobot >= 0.4.4 (checked against 0.6's
+  ``get_feature_stats`` / ``compute_episode_stats``): min, max, mean, std (population), count
+  and the quantiles q01, q10, q50, q90, q99 per feature, reduced over every axis but the last
+  (a (N, 3) point cloud's stats are (3,)); image stats per channel in [0, 1], shape (3, 1, 1).
+  Computed exactly in float64 over every frame (LeRobot estimates quantiles from a histogram,
+  samples at most ~10k frames of an image feature, and bounds the global quantiles by the
+  episodes' extremes; the per-episode ``stats/*`` columns are the same statistics per episode).
 - A store holds one instruction per episode, so an imported episode must have one task; an
   episode whose frames name several tasks is refused.
 - Reading is lenient where LeRobot's writer is strict: every ``data/*/*.parquet`` is read and
@@ -339,58 +344,76 @@ def _hf_feature(spec: dict[str, Any]) -> dict[str, Any]:
     return {"shape": list(shape), "dtype": dtype, "_type": f"Array{len(shape)}D"}
 
 
-class _Stats:
-    """min / max / mean / std / count of one feature, per episode and over all frames
-    (combined as LeRobot's aggregate_stats: weighted means, pooled variance)."""
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # LeRobot's DEFAULT_QUANTILES, keys q01 ... q99
 
-    def __init__(self, image: bool) -> None:
-        self.image = image
-        self.parts: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
-    def add(self, x: np.ndarray) -> dict[str, list]:
-        x = np.asarray(x)
-        if self.image:  # (T, H, W, 3) -> per channel in [0, 1], (3, 1, 1)
-            v = x.astype(np.float64).reshape(-1, x.shape[-1]) / 255.0
-            shape = (x.shape[-1], 1, 1)
-        else:
-            v = x.astype(np.float64).reshape(len(x), -1)
-            shape = x.shape[1:] if x.ndim > 1 else (1,)
-        part = (
-            len(x),
-            v.min(0).reshape(shape),
-            v.max(0).reshape(shape),
-            v.mean(0).reshape(shape),
-            v.std(0).reshape(shape),
-        )
-        self.parts.append(part)
-        return self._dict(*part)
+def _quantile_key(q: float) -> str:
+    return f"q{round(q * 100):02d}"
 
-    def total(self) -> dict[str, list]:
-        n = np.array([p[0] for p in self.parts], dtype=np.float64)
-        w = (n / n.sum()).reshape(-1, *[1] * self.parts[0][3].ndim)
-        means = np.stack([p[3] for p in self.parts])
-        mean = (w * means).sum(0)
-        var = (w * (np.stack([p[4] for p in self.parts]) ** 2 + (means - mean) ** 2)).sum(0)
-        mins = np.stack([p[1] for p in self.parts]).min(0)
-        maxs = np.stack([p[2] for p in self.parts]).max(0)
-        return self._dict(int(n.sum()), mins, maxs, mean, np.sqrt(var))
 
-    @staticmethod
-    def _dict(n, lo, hi, mean, std) -> dict[str, list]:
-        return {
-            "min": lo.tolist(),
-            "max": hi.tolist(),
-            "mean": mean.tolist(),
-            "std": std.tolist(),
-            "count": [int(n)],
-        }
+def feature_stats(x: np.ndarray, image: bool) -> dict[str, list]:
+    """A feature's statistics over frames ``x`` (T, *shape), in the shapes LeRobot's
+    ``compute_episode_stats`` gives (lerobot >= 0.4.4): every axis but the last is reduced, so
+    (1,) for a scalar, (C,) for a (T, C) vector or a (T, N, C) point cloud; an image's are per
+    channel in [0, 1], (3, 1, 1). min, max, mean, std (population), count [T], and the
+    quantiles q01, q10, q50, q90, q99, all computed exactly in float64 (numpy's linear
+    quantiles; LeRobot estimates them from a 5000-bin histogram). Images are counted by value
+    (uint8: 256 bins), so a whole camera costs no float copy."""
+    x = np.asarray(x)
+    n = len(x)
+    if image:
+        channels = x.shape[-1]
+        flat = x.reshape(-1, channels)
+        columns = [_counted_stats(np.bincount(flat[:, c], minlength=256)) for c in range(channels)]
+        shape: tuple[int, ...] = (channels, 1, 1)
+        scale = 255.0
+    else:
+        v = x.reshape(n, 1) if x.ndim == 1 else x.reshape(-1, x.shape[-1])
+        columns = [_column_stats(v[:, c]) for c in range(v.shape[1])]
+        shape = (v.shape[1],)
+        scale = 1.0
+    names = ["min", "max", "mean", "std", *map(_quantile_key, QUANTILES)]
+    out: dict[str, list] = {}
+    for i, name in enumerate(names):
+        values = np.array([col[i] for col in columns], dtype=np.float64) / scale
+        out[name] = values.reshape(shape).tolist()
+        if name == "std":
+            out["count"] = [int(n)]
+    return {k: out[k] for k in ["min", "max", "mean", "std", "count", *names[4:]]}
+
+
+def _column_stats(col: np.ndarray) -> list[float]:
+    c = np.asarray(col, dtype=np.float64).ravel()
+    qs = np.quantile(c, QUANTILES)
+    return [c.min(), c.max(), c.mean(), c.std(), *qs]
+
+
+def _counted_stats(counts: np.ndarray) -> list[float]:
+    """The statistics of integer values 0..len(counts)-1 given how often each occurs (exactly
+    what :func:`_column_stats` gives on the values themselves)."""
+    values = np.arange(len(counts), dtype=np.float64)
+    n = counts.sum()
+    present = np.flatnonzero(counts)
+    mean = float((values * counts).sum() / n)
+    var = float((((values - mean) ** 2) * counts).sum() / n)
+    cum = np.cumsum(counts)
+
+    def order_stat(k: int) -> float:  # the k-th smallest value (0-based)
+        return float(np.searchsorted(cum, k, side="right"))
+
+    qs = []
+    for q in QUANTILES:  # numpy's "linear": position (n - 1) q between two order statistics
+        h = (n - 1) * q
+        lo = int(np.floor(h))
+        a, b = order_stat(lo), order_stat(min(lo + 1, n - 1))
+        qs.append(a + (h - lo) * (b - a))
+    return [float(present[0]), float(present[-1]), mean, float(np.sqrt(var)), *qs]
 
 
 def _write_frames(root: Path, store, specs, task_of_episode, fps: int, file_mb: float):
     """Write data/chunk-*/file-*.parquet; return the episodes table's rows and stats.json."""
     pa, pq = _pa()
-    stats = {s["feature"]: _Stats(s["image"]) for s in specs.values()}
-    stats.update({k: _Stats(False) for k in _DEFAULT})
+    defaults_all: dict[str, list[np.ndarray]] = {k: [] for k in _DEFAULT}
     hf = {s["feature"]: _hf_feature(s) for s in specs.values()}
     hf.update({k: {"dtype": d, "_type": "Value"} for k, d in _DEFAULT.items()})
     limit = file_mb * (1 << 20)
@@ -404,7 +427,7 @@ def _write_frames(root: Path, store, specs, task_of_episode, fps: int, file_mb: 
             for key, s in specs.items():
                 x = store[key][sl]
                 cols[s["feature"]] = _image_column(pa, x) if s["image"] else _numeric_column(pa, x)
-                ep_stats[s["feature"]] = stats[s["feature"]].add(x)
+                ep_stats[s["feature"]] = feature_stats(x, s["image"])
             frame = np.arange(length, dtype=np.int64)
             defaults = {
                 "timestamp": (frame / fps).astype(np.float32),
@@ -415,7 +438,8 @@ def _write_frames(root: Path, store, specs, task_of_episode, fps: int, file_mb: 
             }
             for k, v in defaults.items():
                 cols[k] = pa.array(v)
-                ep_stats[k] = stats[k].add(v)
+                ep_stats[k] = feature_stats(v, False)
+                defaults_all[k].append(v)
             table = pa.table(cols)
             if schema is None:
                 schema = table.schema.with_metadata(
@@ -452,7 +476,11 @@ def _write_frames(root: Path, store, specs, task_of_episode, fps: int, file_mb: 
     finally:
         if writer is not None:
             writer.close()
-    return rows, {feature: st.total() for feature, st in stats.items()}
+    # over every frame (not pooled from the episodes: LeRobot's aggregate_stats can only bound
+    # the quantiles by the episodes' extremes)
+    stats = {s["feature"]: feature_stats(store[key], s["image"]) for key, s in specs.items()}
+    stats.update({k: feature_stats(np.concatenate(v), False) for k, v in defaults_all.items()})
+    return rows, stats
 
 
 def _task_text(store: ReplayStore, e: int) -> str:
