@@ -66,8 +66,8 @@ def test_layout_keys_shapes_dtypes(store2: Path) -> None:
     act = np.asarray(root["data/action"][:])
     np.testing.assert_array_equal(np.sort(np.unique(act[:, 9])), np.array([-1, 1], np.float32))
     np.testing.assert_allclose(np.linalg.norm(act[:, 3:6], axis=1), 1.0, atol=1e-5)
-    # no temporary directory is left beside the store
-    assert sorted(p.name for p in store2.parent.iterdir()) == ["demo.zarr"]
+    # no temporary directory is left beside the store; only its lock file (data/_lock.py)
+    assert sorted(p.name for p in store2.parent.iterdir()) == [".demo.zarr.lock", "demo.zarr"]
 
 
 def test_step_t_holds_observation_before_action_t(store2: Path) -> None:

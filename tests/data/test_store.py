@@ -174,7 +174,10 @@ def test_interrupted_append_never_damages_existing(tmp_path, monkeypatch, where)
     assert s.n_episodes == 3 and s.instructions == ["a", "b", "c"]
     np.testing.assert_array_equal(s.episode(2)["action"], new[0]["action"])
     np.testing.assert_array_equal(s["agent_pos"][: before.n_steps], old["agent_pos"])
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.zarr"]  # temporaries removed
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        ".d.zarr.lock",
+        "d.zarr",
+    ]  # temporaries removed
 
 
 def test_crash_between_renames_is_recovered(tmp_path):
@@ -186,7 +189,7 @@ def test_crash_between_renames_is_recovered(tmp_path):
     np.testing.assert_array_equal(s["action"], before)
     write_store(path, _episodes(1, seed=3), append=True)
     assert ReplayStore.open(path).n_episodes == 3
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.zarr"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".d.zarr.lock", "d.zarr"]
 
 
 def test_write_without_append_replaces(tmp_path):

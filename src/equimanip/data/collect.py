@@ -330,13 +330,22 @@ def main(args: Args) -> int:
     """Run the collection; returns 0 when the episodes asked for were written, else 1.
 
     Each successful episode is in the store as soon as it ends (see the module docstring).
+    The store is locked for the whole run (:class:`~equimanip.data._lock.StoreLock`): a second
+    collect into it meanwhile is refused at once, naming this one, before it collects anything.
     """
+    from ._lock import StoreLock
+
+    _check_task_setting(args.task, args.setting)
+    _check_env_limits(args)
+    with StoreLock(args.out):
+        return _collect(args)
+
+
+def _collect(args: Args) -> int:
     from ..envs import make
     from ._atomic import recover_dir
     from .store import ReplayStore, append_episodes, write_store
 
-    _check_task_setting(args.task, args.setting)
-    _check_env_limits(args)
     out = args.out
     recover_dir(out)  # an interrupted swap: the store is put back before it is looked at
     has_data = out.exists() and (not out.is_dir() or any(out.iterdir()))

@@ -43,6 +43,7 @@ import numpy as np
 import zarr
 
 from ._atomic import recover_dir, replace_dir, temp_sibling, write_text_atomic
+from ._lock import StoreLock
 
 __all__ = ["ReplayStore", "StoreError", "append_episodes", "write_store"]
 
@@ -50,6 +51,7 @@ _CHUNK_BYTES = 4 << 20  # data chunks along time
 _READ_BYTES = 64 << 20  # rows decoded per read call (several chunks, decoded concurrently)
 _META_CHUNK = 4096  # entries per chunk of meta/episode_ends, meta/keyframes
 _INSTR_CHUNK = 1024
+_LOCK_WAIT = 120.0  # seconds a writer waits for another one to finish
 _INSTR_WIDTH = 64  # meta/instructions' width is a multiple: appends rarely need a wider dtype
 # every chunk is written, even one equal to the fill value (zarr >= 2.11 and zarr 3 skip those by
 # default), so that a missing chunk file always means damage, never zeros
@@ -323,6 +325,11 @@ def write_store(
     Returns the path.
     """
     path = Path(path)
+    with StoreLock(path, wait=_LOCK_WAIT):
+        return _write_store(path, episodes, meta, append)
+
+
+def _write_store(path: Path, episodes, meta, append: bool) -> Path:
     recover_dir(path, clean_temp=True)
     if append and path.exists():
         return append_episodes(path, episodes, meta)
@@ -356,9 +363,16 @@ def append_episodes(
     replaced by a rename (zarr 3's local store writes a temporary file first), so an
     interruption at any moment leaves the old episodes intact and none of the new ones, or
     all of them. ``attrs`` may then already hold the new values (collect trims its
-    per-episode lists to the committed episodes). One writer at a time.
+    per-episode lists to the committed episodes). One writer at a time: the store's lock
+    (:class:`~equimanip.data._lock.StoreLock`) is taken, waiting up to 120 s for another
+    writer, then refused naming it.
     """
     path = Path(path)
+    with StoreLock(path, wait=_LOCK_WAIT):
+        return _append_episodes(path, episodes, meta)
+
+
+def _append_episodes(path: Path, episodes, meta) -> Path:
     recover_dir(path, clean_temp=True)
     old = ReplayStore.open(path, required=())
     where = old._where()
