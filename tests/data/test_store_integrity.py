@@ -112,7 +112,9 @@ def test_corrupt_metadata_names_the_array(tmp_path):
 
 
 def _poke(path, key, step, value):
-    """Set one value of step ``step`` of ``data/<key>`` as another writer (or bit rot) would."""
+    """Set one value of step ``step`` of ``data/<key>`` as another writer would (one that keeps
+    no checksums: the store then has none, as a store another tool wrote)."""
+    (path / store_mod.CHECKSUMS).unlink()
     arr = zarr.open_array(str(path / "data" / key), mode="r+", config={"write_empty_chunks": True})
     row = arr[step]
     row.flat[2] = value
@@ -207,3 +209,59 @@ def test_arrays_longer_than_episode_ends_are_trimmed(tmp_path):
     s = ReplayStore.open(tmp_path / "long.zarr")
     assert s.n_steps == 5
     np.testing.assert_array_equal(s["action"], action[:5])
+
+
+def _flip(file, offset, bit=0):
+    raw = bytearray(file.read_bytes())
+    raw[offset] ^= 1 << bit
+    file.write_bytes(bytes(raw))
+
+
+def test_flipped_bit_in_a_chunk_names_array_chunk_and_file(tmp_path, small_chunks):
+    """One bit flipped past a chunk's blosc header: blosc decodes it without an error (into wrong
+    values, which trained silently); the CRC-32 recorded per chunk file
+    (meta/chunk_crc32.json) names array, chunk, rows and file. Other arrays still read."""
+    eps = _episodes()
+    path = write_store(tmp_path / "d.zarr", eps)
+    table = json.loads((path / store_mod.CHECKSUMS).read_text())
+    assert table["algorithm"] == "crc32"
+    assert sorted(table["arrays"]["data/point_cloud"]) == ["0.0.0", "1.0.0", "2.0.0", "3.0.0"]
+    f = path / "data" / "point_cloud" / "2.0.0"
+    _flip(f, len(f.read_bytes()) - 5)  # inside the compressed data: the header stays valid
+    s = ReplayStore.open(path)
+    np.testing.assert_array_equal(s["action"], np.concatenate([e["action"] for e in eps]))
+    with pytest.raises(
+        StoreError,
+        match=r"d\.zarr.*data/point_cloud chunk 2\.0\.0 \(rows 32\.\.47, .*2\.0\.0'\) has "
+        r"CRC-32 [0-9a-f]{8}, not the [0-9a-f]{8} recorded",
+    ):
+        s["point_cloud"]
+    # the metadata arrays too (read when the store is opened)
+    path2 = write_store(tmp_path / "e.zarr", eps)
+    _flip(path2 / "meta" / "episode_ends" / "0", 20, bit=3)
+    with pytest.raises(StoreError, match=r"e\.zarr.*meta/episode_ends chunk 0 .*(CRC-32|decoded)"):
+        ReplayStore.open(path2)
+
+
+def test_checksums_follow_appends_and_stay_readable_by_zarr(tmp_path, small_chunks):
+    """Appends keep the checksums current (the last partial chunk is rewritten, instructions
+    widened); the store stays a plain zarr v2 group (the sidecar is a file, not an array)."""
+    path = write_store(tmp_path / "d.zarr", _episodes(2), {"instructions": ["a", "b"]})
+    long = "a much longer instruction " * 4
+    for i in range(3):
+        write_store(path, _episodes(1, T=7, seed=i), {"instructions": [long]}, append=True)
+    s = ReplayStore.open(path).verify()
+    assert s.n_episodes == 5 and s.instructions[-1] == long
+    assert json.loads((path / store_mod.CHECKSUMS).read_text())["arrays"] == {
+        name: {k: [v] for k, v in store_mod._chunk_crcs(path / name).items()}
+        for name in [
+            "data/action",
+            "data/agent_pos",
+            "data/point_cloud",
+            "meta/episode_ends",
+            "meta/instructions",
+        ]
+    }
+    root = zarr.open_group(str(path), mode="r")
+    assert sorted(root["meta"].array_keys()) == ["episode_ends", "instructions"]
+    np.testing.assert_array_equal(root["data/action"][:], s["action"])

@@ -8,6 +8,8 @@ Layout (zarr v2 format, readable by zarr 2 and 3 and by diffusion_policy / DP3 /
       meta/instructions   (E,) <U         optional, one language instruction per episode
       meta/keyframes      (K,) int64      optional, GLOBAL step indices of keyframes (sorted)
       meta/attrs.json                     optional, JSON metadata (task, settings, seeds, ...)
+      meta/chunk_crc32.json               CRC-32 of every chunk file as written (equimanip's;
+                                          zarr and diffusion_policy ignore it)
 
 Keys used by equimanip (world frame, metres, float32; see docs/conventions.md):
 ``point_cloud`` (T, N, 3[+3]), ``agent_pos`` (T, 13), ``gravity`` (T, 3) unit direction,
@@ -22,7 +24,9 @@ so an interruption at any moment leaves the old episodes or old + new, never a p
 What a reader refuses (:class:`StoreError`, naming the store, the array and the place): a
 missing ``data`` group, ``meta/episode_ends`` or required key, inconsistent lengths, a chunk
 file missing from disk (zarr would return its fill value, zeros, for it), a chunk that does not
-decode, and a NaN or inf value (named by episode and step). Chunks are listed when the store is
+decode, a chunk file whose CRC-32 is not the one recorded in ``meta/chunk_crc32.json`` when it
+was written (a flipped bit that blosc would decode silently), and a NaN or inf value (named by
+episode and step). Chunks are listed when the store is
 opened; an array is decoded and checked, chunk by chunk, when it is first read (datasets here
 are small: a reader loads each array into memory).
 """
@@ -35,6 +39,7 @@ import math
 import os
 import re
 import shutil
+import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -51,6 +56,7 @@ _CHUNK_BYTES = 4 << 20  # data chunks along time
 _READ_BYTES = 64 << 20  # rows decoded per read call (several chunks, decoded concurrently)
 _META_CHUNK = 4096  # entries per chunk of meta/episode_ends, meta/keyframes
 _INSTR_CHUNK = 1024
+CHECKSUMS = "meta/chunk_crc32.json"  # CRC-32 of every chunk file equimanip wrote
 _LOCK_WAIT = 120.0  # seconds a writer waits for another one to finish
 _INSTR_WIDTH = 64  # meta/instructions' width is a multiple: appends rarely need a wider dtype
 # every chunk is written, even one equal to the fill value (zarr >= 2.11 and zarr 3 skip those by
@@ -88,8 +94,10 @@ class ReplayStore:
         attrs: Mapping[str, Any] | None = None,
         path: str | os.PathLike | None = None,
         _lazy: Mapping[str, Any] | None = None,
+        _crcs: Mapping[str, Any] | None = None,
     ) -> None:
         self.path = None if path is None else Path(path)
+        self._crcs = dict(_crcs or {})  # {array: {chunk key: [CRC-32, ...]}} (CHECKSUMS)
         self._data: dict[str, np.ndarray] = dict(data)
         self._lazy = dict(_lazy or {})  # {key: zarr array}, read on first access
         self.episode_ends = np.asarray(episode_ends, dtype=np.int64).reshape(-1)
@@ -146,10 +154,11 @@ class ReplayStore:
             raise StoreError(f"{where} has no 'meta/episode_ends' (not in diffusion_policy layout)")
         if not _has_member(path, "data"):
             raise StoreError(f"{where} has no 'data' group")
+        crcs = _read_crcs(path)
         meta = {name: _open_array(root, path, name) for name in _member_arrays(path, "meta")}
         for name, arr in meta.items():
             _check_chunks(arr, path, name, None, missing_chunks)
-        ends = _read_episode_ends(meta, path)
+        ends = _read_episode_ends(meta, path, crcs)
         n_steps = int(ends[-1]) if len(ends) else 0
         data = {}
         for name in _member_arrays(path, "data"):
@@ -170,11 +179,12 @@ class ReplayStore:
         return cls(
             {},
             ends,
-            instructions=_read_instructions(meta.get("meta/instructions"), len(ends), path),
-            keyframes=_read_keyframes(meta.get("meta/keyframes"), n_steps, path),
+            instructions=_read_instructions(meta.get("meta/instructions"), len(ends), path, crcs),
+            keyframes=_read_keyframes(meta.get("meta/keyframes"), n_steps, path, crcs),
             attrs=_read_attrs(path),
             path=path,
             _lazy=data,
+            _crcs=crcs,
         )
 
     @classmethod
@@ -203,7 +213,12 @@ class ReplayStore:
                     f"{self._where()} has no key {key!r} under data/; keys: {self.keys()}"
                 )
             self._data[key] = _read(
-                self._lazy[key], f"data/{key}", self.n_steps, self.path, self.episode_ends
+                self._lazy[key],
+                f"data/{key}",
+                self.n_steps,
+                self.path,
+                self.episode_ends,
+                crcs=self._crcs.get(f"data/{key}"),
             )
         return self._data[key]
 
@@ -393,12 +408,21 @@ def _append_episodes(path: Path, episodes, meta) -> Path:
     _remove_leftovers(path)
     # consolidated metadata (another tool's) would go stale; zarr falls back to each array's
     (path / ".zmetadata").unlink(missing_ok=True)
+    written: dict[str, dict[str, int]] = {}  # the new checksums of every chunk rewritten
     with zarr.config.set(_ZARR_WRITE):
         root = zarr.open_group(str(path), mode="r+", use_consolidated=False)
         for key, rows in new_data.items():  # (1): past the end: invisible until the commit
             arr = root[f"data/{key}"]
             arr.resize((t0 + len(rows), *arr.shape[1:]))
             arr[t0:] = rows
+            c = arr.chunks
+            grid = [range(t0 // c[0], math.ceil(arr.shape[0] / c[0]))]
+            grid += [range(math.ceil(n / k)) for n, k in zip(arr.shape[1:], c[1:])]
+            keys = [arr.metadata.encode_chunk_key(i) for i in itertools.product(*grid)]
+            written[f"data/{key}"] = _chunk_crcs(path / "data" / key, keys)
+    # recorded beside the old values: a chunk holding committed rows may have changed (the last,
+    # partial one); until the commit below, the old bytes and the new are both right
+    _merge_crcs(path, written, keep_old=True)
     if attrs:  # (2)
         write_text_atomic(path / "meta" / "attrs.json", _attrs_json({**old.attrs, **attrs}))
     updates: dict[str, np.ndarray] = {}  # (3), in this order: episode_ends last
@@ -406,7 +430,8 @@ def _append_episodes(path: Path, episodes, meta) -> Path:
         values = np.asarray(list(old.instructions or []) + instr)
         width = np.dtype(_open_meta(path, "instructions").dtype)
         if width.kind == "U" and values.dtype.itemsize > width.itemsize:
-            _rewrite_instructions(path, values)  # wider dtype: a new array, swapped in whole
+            # wider dtype: a new array, swapped in whole
+            written["meta/instructions"] = _rewrite_instructions(path, values)
         else:
             updates["instructions"] = values
     if kf is not None:
@@ -415,7 +440,8 @@ def _append_episodes(path: Path, episodes, meta) -> Path:
     # the committed lengths: entries past them (an interrupted append's) are rewritten
     n_kf = 0 if old.keyframes_global is None else len(old.keyframes_global)
     committed = {"instructions": old.n_episodes, "keyframes": n_kf, "episode_ends": old.n_episodes}
-    _commit_meta(path, updates, committed)
+    written.update(_commit_meta(path, updates, committed))
+    _merge_crcs(path, written, keep_old=False)  # committed: only the new bytes are right
     return path
 
 
@@ -452,7 +478,9 @@ def _check_appendable(old: ReplayStore, new_data, instr, kf) -> None:
             )
 
 
-def _commit_meta(path: Path, updates: dict[str, np.ndarray], committed: dict[str, int]) -> None:
+def _commit_meta(
+    path: Path, updates: dict[str, np.ndarray], committed: dict[str, int]
+) -> dict[str, dict[str, int]]:
     """Set the 1-D arrays ``meta/<name>`` to ``updates[name]``, whose first ``committed[name]``
     entries are those on disk: stage each in a temporary array with the same metadata, move
     its chunk files from the one holding entry ``committed[name]`` on (past what readers
@@ -474,6 +502,8 @@ def _commit_meta(path: Path, updates: dict[str, np.ndarray], committed: dict[str
             first = committed[name] // chunk
             keys = [arr.metadata.encode_chunk_key((i,)) for i in range(first, arr.nchunks)]
             staged.append((dst, tmp, keys))
+        crcs = {f"meta/{dst.name}": _chunk_crcs(tmp, keys) for dst, tmp, keys in staged}
+        _merge_crcs(path, crcs, keep_old=True)
         for dst, tmp, keys in staged:  # beyond the old shapes: no reader sees them yet
             for key in keys:
                 (dst / key).parent.mkdir(parents=True, exist_ok=True)
@@ -482,21 +512,25 @@ def _commit_meta(path: Path, updates: dict[str, np.ndarray], committed: dict[str
             _rename(tmp / ".zarray", dst / ".zarray")
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+    return crcs
 
 
 def _rename(src: Path, dst: Path) -> None:
     os.replace(src, dst)  # atomic; replaces dst
 
 
-def _rewrite_instructions(path: Path, values: np.ndarray) -> None:
+def _rewrite_instructions(path: Path, values: np.ndarray) -> dict[str, int]:
     dst = path / "meta" / "instructions"
     tmp = temp_sibling(path)
     try:
         root = zarr.open_group(str(tmp), mode="w", zarr_format=2)
         _create(root, "instructions", _instructions_array(values.tolist()), (_INSTR_CHUNK,))
+        crcs = _chunk_crcs(tmp / "instructions")
+        _merge_crcs(path, {"meta/instructions": crcs}, keep_old=True)
         replace_dir(tmp / "instructions", dst)  # ReplayStore.open recovers a half-done swap
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    return crcs
 
 
 def _open_meta(path: Path, name: str):
@@ -543,6 +577,7 @@ def _write_dir(path, data, ends, instructions, keyframes, attrs) -> None:
         _create(m, "keyframes", np.asarray(keyframes, dtype=np.int64), (_META_CHUNK,))
     if attrs:
         (Path(path) / "meta" / "attrs.json").write_text(_attrs_json(attrs))
+    _write_crcs(Path(path), _all_crcs(Path(path)))
 
 
 def _concat_episodes(
@@ -624,7 +659,7 @@ def _check_episode_ends(ends: np.ndarray, where: str) -> None:
         )
 
 
-def _read_episode_ends(meta: Mapping[str, Any], path: Path) -> np.ndarray:
+def _read_episode_ends(meta: Mapping[str, Any], path: Path, crcs) -> np.ndarray:
     arr = meta.get("meta/episode_ends")
     if arr is None:
         if _has_member(path, "meta/episode_ends"):
@@ -637,12 +672,13 @@ def _read_episode_ends(meta: Mapping[str, Any], path: Path) -> np.ndarray:
             f"{_where(path)}: meta/episode_ends must be a 1-D integer array; got "
             f"{arr.dtype}{tuple(arr.shape)}"
         )
-    ends = _read(arr, "meta/episode_ends", arr.shape[0], path).astype(np.int64)
+    ends = _read(arr, "meta/episode_ends", arr.shape[0], path, crcs=crcs.get("meta/episode_ends"))
+    ends = ends.astype(np.int64)
     _check_episode_ends(ends, _where(path))
     return ends
 
 
-def _read_instructions(arr, n_episodes: int, path: Path) -> list[str] | None:
+def _read_instructions(arr, n_episodes: int, path: Path, crcs) -> list[str] | None:
     """The first ``n_episodes`` instructions (later ones belong to an uncommitted append)."""
     if arr is None:
         return None
@@ -651,10 +687,11 @@ def _read_instructions(arr, n_episodes: int, path: Path) -> list[str] | None:
             f"{_where(path)}: meta/instructions has {arr.shape[0] if arr.ndim else 0} entries "
             f"for {n_episodes} episodes"
         )
-    return [str(s) for s in _read(arr, "meta/instructions", n_episodes, path).tolist()]
+    values = _read(arr, "meta/instructions", n_episodes, path, crcs=crcs.get("meta/instructions"))
+    return [str(s) for s in values.tolist()]
 
 
-def _read_keyframes(arr, n_steps: int, path: Path) -> np.ndarray | None:
+def _read_keyframes(arr, n_steps: int, path: Path, crcs) -> np.ndarray | None:
     """Keyframes before ``n_steps`` (later ones belong to an uncommitted append)."""
     if arr is None:
         return None
@@ -663,7 +700,8 @@ def _read_keyframes(arr, n_steps: int, path: Path) -> np.ndarray | None:
             f"{_where(path)}: meta/keyframes must be a 1-D integer array; got "
             f"{arr.dtype}{tuple(arr.shape)}"
         )
-    kf = _read(arr, "meta/keyframes", arr.shape[0], path).astype(np.int64)
+    kf = _read(arr, "meta/keyframes", arr.shape[0], path, crcs=crcs.get("meta/keyframes"))
+    kf = kf.astype(np.int64)
     return kf[kf < n_steps]
 
 
@@ -768,9 +806,19 @@ def _check_blosc_size(file: Path, path: Path, name: str, key: str) -> None:
         )
 
 
-def _read(arr, name: str, n_rows: int, path: Path | None, ends: np.ndarray | None = None):
+def _read(
+    arr,
+    name: str,
+    n_rows: int,
+    path: Path | None,
+    ends: np.ndarray | None = None,
+    *,
+    crcs: Mapping[str, list[int]] | None = None,
+):
     """Rows ``[0, n_rows)`` of ``arr`` as numpy, read in slabs of whole chunks; a chunk that does
-    not decode and (float arrays, with ``ends``) a NaN / inf raise StoreError naming it."""
+    not decode, a chunk file whose CRC-32 is not the one recorded when it was written (``crcs``,
+    from :data:`CHECKSUMS`) and (float arrays, with ``ends``) a NaN / inf raise StoreError
+    naming it."""
     out = np.empty((n_rows, *arr.shape[1:]), dtype=arr.dtype)
     if n_rows == 0:
         return out
@@ -783,10 +831,114 @@ def _read(arr, name: str, n_rows: int, path: Path | None, ends: np.ndarray | Non
             block = arr[start:stop]
         except Exception as e:
             raise _decode_error(arr, name, start, stop, path, e) from e
+        if crcs and path is not None:
+            _check_crcs(arr, name, start, stop, n_rows, path, crcs)
         if ends is not None:
             _check_finite(block, name, start, _where(path), ends)
         out[start:stop] = block
     return out
+
+
+def _check_crcs(arr, name: str, start: int, stop: int, n_rows: int, path: Path, crcs) -> None:
+    """The chunk files holding rows ``[start, stop)`` have a CRC-32 recorded for them.
+
+    A chunk that also holds rows past the committed ``n_rows`` of an array longer than that
+    (an append interrupted after writing its rows, before recording their checksums) may differ:
+    it is not held against the store."""
+    c = arr.chunks
+    trailing = [range(math.ceil(s / k)) for s, k in zip(arr.shape[1:], c[1:])]
+    for idx in itertools.product(range(start // c[0], math.ceil(stop / c[0])), *trailing):
+        key = arr.metadata.encode_chunk_key(idx)
+        want = crcs.get(key)
+        if not want:
+            continue
+        file = path / name / key
+        got = _crc_of(file)
+        if got in want:
+            continue
+        if arr.shape[0] > n_rows and (idx[0] + 1) * c[0] > n_rows:
+            continue  # holds an uncommitted append's rows
+        rows = f"rows {idx[0] * c[0]}..{min((idx[0] + 1) * c[0], arr.shape[0]) - 1}"
+        raise StoreError(
+            f"{_where(path)}: {name} chunk {key} ({rows}, {str(file)!r}) has CRC-32 "
+            f"{got:08x}, not the {want[-1]:08x} recorded when it was written ({CHECKSUMS}): "
+            "its bytes changed (a flipped bit, a damaged disk or copy). Restore the store from "
+            f"a copy or collect it again; if another tool rewrote the store on purpose, delete "
+            f"{CHECKSUMS} to read it unchecked"
+        )
+
+
+def _crc_of(file: Path) -> int:
+    crc = 0
+    with open(file, "rb") as f:
+        while block := f.read(1 << 22):
+            crc = zlib.crc32(block, crc)
+    return crc
+
+
+def _chunk_crcs(array_dir: Path, keys: Iterable[str] | None = None) -> dict[str, int]:
+    """CRC-32 of the chunk files ``keys`` of an array (default: every file but metadata)."""
+    if keys is None:
+        keys = []
+        for dirpath, _, files in os.walk(array_dir):
+            rel = Path(dirpath).relative_to(array_dir).as_posix()
+            keys += [f if rel == "." else f"{rel}/{f}" for f in files if not f.startswith(".")]
+        keys = [k for k in keys if not _LEFTOVER.search(k)]
+    return {k: _crc_of(array_dir / k) for k in keys if (array_dir / k).is_file()}
+
+
+def _read_crcs(path: Path) -> dict[str, dict[str, list[int]]]:
+    """The recorded checksums ``{array: {chunk key: [CRC-32, ...]}}``; ``{}`` for a store
+    without them (another writer's)."""
+    file = path / CHECKSUMS
+    if not file.is_file():
+        return {}
+    try:
+        table = json.loads(file.read_text())
+        arrays = table["arrays"]
+        return {
+            str(name): {str(k): [int(x) for x in v] for k, v in chunks.items()}
+            for name, chunks in arrays.items()
+        }
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        raise StoreError(
+            f"{_where(path)}: {CHECKSUMS} cannot be read ({type(e).__name__}: {e}); restore it "
+            "from a copy, or delete it to read the store unchecked"
+        ) from e
+
+
+def _write_crcs(path: Path, table: Mapping[str, Mapping[str, list[int]]]) -> None:
+    body = {
+        "format": "equimanip chunk checksums",
+        "algorithm": "crc32",
+        "about": "zlib.crc32 of each chunk file, as written; a reader refuses a chunk whose "
+        "file has none of the listed values",
+        "arrays": {n: dict(sorted(c.items())) for n, c in sorted(table.items())},
+    }
+    write_text_atomic(path / CHECKSUMS, json.dumps(body, separators=(",", ":")))
+
+
+def _all_crcs(path: Path) -> dict[str, dict[str, list[int]]]:
+    """Checksums of every chunk of every array of the store at ``path``."""
+    return {
+        name: {k: [v] for k, v in _chunk_crcs(path / name).items()}
+        for group in ("data", "meta")
+        for name in _member_arrays(path, group)
+    }
+
+
+def _merge_crcs(path: Path, new: Mapping[str, Mapping[str, int]], *, keep_old: bool) -> None:
+    """Record ``new`` checksums: beside the old ones (``keep_old``, before the files change, so
+    that an interruption leaves either accepted) or instead of them (after the commit)."""
+    table = _read_crcs(path)
+    if not table:
+        return  # a store without checksums (another writer's) stays without
+    for name, chunks in new.items():
+        entry = table.setdefault(name, {})
+        for key, crc in chunks.items():
+            old = entry.get(key, []) if keep_old else []
+            entry[key] = [*[x for x in old if x != crc], crc]
+    _write_crcs(path, table)
 
 
 def _decode_error(arr, name: str, start: int, stop: int, path, error: Exception) -> StoreError:
