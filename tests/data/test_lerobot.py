@@ -496,3 +496,61 @@ def test_stats_as_current_lerobot_computes_them(exported):
             np.testing.assert_allclose(got, value, rtol=1e-12, atol=1e-12, err_msg=feature)
     np.testing.assert_allclose(stats["index"]["q50"], [17.5])
     assert stats["index"]["count"] == [36]
+
+
+def _column_chunk(path, prefix: str) -> tuple[int, int]:
+    """(offset, size) in the file of the first column chunk whose leaf path starts ``prefix``."""
+    md = pq.ParquetFile(path).metadata
+    for j in range(md.num_columns):
+        col = md.row_group(0).column(j)
+        if col.path_in_schema.startswith(prefix):
+            start = col.dictionary_page_offset or col.data_page_offset
+            return start, col.total_compressed_size
+    raise AssertionError(prefix)
+
+
+def test_damaged_parquet_is_refused_by_name(tmp_path):
+    """64 bytes overwritten in the middle of a foreign data file's point cloud (LeRobot writes no
+    page checksums): it imported with exit 0, coordinates up to 3.4e38, then trained. The
+    coordinate check (±1e3 m) names key, episode and step; nothing is written."""
+    root = tmp_path / "lr"
+    _foreign(root)
+    data = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(data)
+    rng = np.random.default_rng(4)
+    cloud = rng.uniform(-0.5, 0.5, (table.num_rows, 32, 3)).astype(np.float32)
+    column = pa.FixedSizeListArray.from_arrays(
+        pa.FixedSizeListArray.from_arrays(pa.array(cloud.reshape(-1)), 3), 32
+    )
+    table = table.append_column("observation.point_cloud", column)
+    pq.write_table(table, data, compression="none", use_dictionary=False)  # plain floats
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["observation.point_cloud"] = {"dtype": "float32", "shape": [32, 3]}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    offset, size = _column_chunk(data, "observation.point_cloud")
+    raw = bytearray(data.read_bytes())
+    middle = offset + size // 2
+    raw[middle : middle + 64] = b"\x7f" * 64
+    data.write_bytes(bytes(raw))
+    out = tmp_path / "s.zarr"
+    with pytest.raises(
+        ValueError,
+        match=r"key 'point_cloud' holds the coordinate 3\.39\d*e\+38 at episode \d, step",
+    ):
+        dataset_import.main(ImportLeRobot(src=root, out=out))
+    assert not out.exists()
+
+
+def test_flipped_byte_in_an_exported_data_file_fails_its_page_checksum(exported, tmp_path):
+    """``export lerobot`` writes parquet page checksums (CRC-32) and the import verifies them:
+    one flipped bit anywhere in a data page is an error naming the file (it decoded silently)."""
+    _, out = exported
+    lr = tmp_path / "lr"
+    shutil.copytree(out, lr)
+    data = lr / "data/chunk-000/file-000.parquet"
+    offset, size = _column_chunk(data, "observation.state")
+    raw = bytearray(data.read_bytes())
+    raw[offset + size - 9] ^= 0x01  # inside the last value bytes of the page
+    data.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=r"data/chunk-000/file-000\.parquet cannot be read.*CRC"):
+        read_lerobot(lr)

@@ -244,3 +244,42 @@ def test_cli_import_then_equibot_dataset(tmp_path):
     ]
     policy = make_policy(build_policy_config("equibot", "tiny", ("horizon=4", "n_action_steps=2")))
     assert len(policy.make_dataset(store)) > 0
+
+
+def _flip_in_file(path, offset: int, mask: int) -> None:
+    raw = bytearray(path.read_bytes())
+    raw[offset] ^= mask
+    path.write_bytes(bytes(raw))
+
+
+def test_damaged_hdf5_is_refused_by_name(tmp_path):
+    """A flipped byte inside a dataset imported with exit 0 (agent_pos z 0.816 -> 0.566 in the
+    report). Where the file has HDF5's own check (a fletcher32 checksum per chunk), its failure
+    names the demo and dataset; without one, an exponent bit flipped into a coordinate of
+    1e307 m (inf once in float32) is refused by the coordinate check (±1e3 m), naming key,
+    episode and step."""
+    from equimanip.commands import dataset_import
+    from equimanip.commands.dataset import ImportRobomimic
+
+    path = tmp_path / "lift.hdf5"
+    make_robomimic_file(path)
+    with h5py.File(path, "r+") as f:  # demo_1's positions with fletcher32, chunked
+        obs = f["data/demo_1/obs"]
+        pos = obs["robot0_eef_pos"][()]
+        del obs["robot0_eef_pos"]
+        obs.create_dataset("robot0_eef_pos", data=pos, chunks=(T, 3), fletcher32=True)
+    with h5py.File(path, "r") as f:
+        info = f["data/demo_1/obs/robot0_eef_pos"].id.get_chunk_info(0)
+        plain = f["data/demo_0/obs/robot0_eef_pos"].id.get_offset()  # contiguous float64
+    checked = tmp_path / "checked.hdf5"
+    checked.write_bytes(path.read_bytes())
+    _flip_in_file(checked, info.byte_offset + 20, 0x04)
+    with pytest.raises(ValueError, match=r"demo_1/robot0_eef_pos cannot be read .*damaged"):
+        read_robomimic(checked)
+    _flip_in_file(path, plain + 2 * 3 * 8 + 7, 0x40)  # step 2, x: the exponent's top bit
+    out = tmp_path / "s.zarr"
+    with pytest.raises(
+        ValueError, match=r"key 'agent_pos' holds the coordinate -?inf at episode 0, step 2"
+    ):
+        dataset_import.main(ImportRobomimic(src=path, out=out))
+    assert not out.exists()

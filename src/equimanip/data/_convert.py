@@ -29,6 +29,7 @@ __all__ = [
     "add_gravity",
     "check_layout",
     "check_out",
+    "check_range",
     "import_zarr",
     "parse_gravity",
     "parse_renames",
@@ -82,6 +83,42 @@ def check_layout(episodes: Sequence[Mapping[str, np.ndarray]], source: str) -> N
         if n_rgb != n_pc:
             raise ValueError(
                 f"{source}: point_rgb has {n_rgb} points per step but point_cloud has {n_pc}"
+            )
+
+
+MAX_COORDINATE = 1e3  # metres: a position beyond this is damage or another unit, not a scene
+
+# key -> the coordinates (metres, world frame) in each step's values
+_POSITIONS = {
+    "agent_pos": lambda a: a[:, :3],
+    "action": lambda a: a[:, :3],
+    "point_cloud": lambda a: a[..., :3],
+}
+
+
+def check_range(episodes: Sequence[Mapping[str, np.ndarray]], source: str) -> None:
+    """Raise ValueError naming key, episode, step and value for a position coordinate of
+    ``agent_pos``, ``action`` or ``point_cloud`` beyond ±:data:`MAX_COORDINATE` m: a damaged file
+    (a few random bytes decode as 1e34) or a dataset in other units. NaN and inf are refused by
+    the store writer, also by name."""
+    for i, ep in enumerate(episodes):
+        for key, coords in _POSITIONS.items():
+            if key not in ep:
+                continue
+            arr = np.asarray(ep[key])
+            if arr.dtype.kind != "f" or arr.ndim < 2:
+                continue
+            v = coords(arr)
+            with np.errstate(invalid="ignore"):
+                bad = np.abs(v) > MAX_COORDINATE
+            if not bad.any():
+                continue
+            step = int(np.argmax(bad.reshape(len(v), -1).any(axis=1)))
+            value = float(v[step][bad[step]].flat[0])
+            raise ValueError(
+                f"{source}: key {key!r} holds the coordinate {value:.6g} at episode {i}, step "
+                f"{step}: positions are metres in the world frame, refused beyond "
+                f"±{MAX_COORDINATE:g} m (a damaged file, or another unit: convert it first)"
             )
 
 
@@ -169,6 +206,7 @@ def write_imported(
     store ``out`` (an existing store is replaced only with ``overwrite``)."""
     out = Path(out)
     check_layout(episodes, source)
+    check_range(episodes, source)
     check_out(out, overwrite=overwrite, kind="zarr store", is_kind=_is_store)
     return write_store(out, episodes, meta)
 

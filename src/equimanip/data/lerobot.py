@@ -455,7 +455,9 @@ def _write_frames(root: Path, store, specs, task_of_episode, fps: int, file_mb: 
             if writer is None:
                 path = root / DATA_PATH.format(chunk_index=chunk, file_index=file)
                 path.parent.mkdir(parents=True, exist_ok=True)
-                writer = pq.ParquetWriter(str(path), schema, compression="snappy")
+                writer = pq.ParquetWriter(
+                    str(path), schema, compression="snappy", write_page_checksum=True
+                )
             writer.write_table(table, row_group_size=max(1, length))
             written += table.nbytes
             row = {
@@ -807,7 +809,11 @@ def _read_frames(pa, pq, root: Path, columns, plan, where) -> dict[str, np.ndarr
         rel = f.relative_to(root).as_posix()
         try:  # pyarrow raises several types (ArrowInvalid is a ValueError) for a damaged file
             names = pq.read_schema(str(f)).names
-            table = pq.read_table(str(f), columns=[c for c in columns if c in names])
+            table = pq.read_table(
+                str(f),
+                columns=[c for c in columns if c in names],
+                page_checksum_verification=True,  # where the writer recorded them (ours)
+            )
         except Exception as e:
             raise ValueError(f"{where}: {rel} cannot be read ({type(e).__name__}: {e})") from e
         missing = [c for c in columns if c not in names and c != "task_index"]

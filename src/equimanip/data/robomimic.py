@@ -202,7 +202,13 @@ def read_robomimic(
         episodes, instructions, offsets = [], [], []
         for name in demos:
             demo = f["data"][name]
-            ep, offset = _demo(demo, name, source, frame, opts, cams, wrist, where)
+            try:
+                ep, offset = _demo(demo, name, source, frame, opts, cams, wrist, where)
+            except OSError as e:  # a read outside _read: name the demo at least
+                raise ValueError(
+                    f"{where}: {name} cannot be read ({e}): the file is damaged (HDF5's "
+                    "checksum or decompression failed); restore it from a copy"
+                ) from e
             if gravity is not None:
                 ep["gravity"] = np.tile(gravity, (len(ep["action"]), 1))
             episodes.append(ep)
@@ -408,7 +414,13 @@ def _read(group, key: str, where: str, name: str) -> np.ndarray:
     if key not in group:
         have = sorted(group.keys())
         raise ValueError(f"{where}: {name} has no {key}; it has {have}")
-    return np.asarray(group[key][()])
+    try:
+        return np.asarray(group[key][()])
+    except OSError as e:  # HDF5's own checks (a fletcher32 checksum, a filter) failed
+        raise ValueError(
+            f"{where}: {name}/{key} cannot be read ({e}): the file is damaged (HDF5's checksum "
+            "or decompression of that dataset failed); restore it from a copy"
+        ) from e
 
 
 def _demo(demo, name, source, frame, opts, cams, wrist, where):
