@@ -228,9 +228,18 @@ def test_foreign_action_layout_refused(tmp_path):
     assert not (tmp_path / "s.zarr").exists()
 
 
-def test_video_feature_refused_unless_dropped(tmp_path):
+def test_video_feature_refused_unless_dropped(tmp_path, monkeypatch):
+    """Without PyAV a video feature is refused, naming it, PyAV and --drop; with it, a video
+    feature that meta/episodes does not place in a file is named."""
+    from equimanip.data import _video
+
     _foreign(tmp_path / "lr", video=True)
-    with pytest.raises(ValueError, match=r"'observation.images.front' is stored as video.*--drop"):
+    with pytest.raises(ValueError, match=r"'observation.images.front'.*no videos/"):
+        read_lerobot(tmp_path / "lr")
+    monkeypatch.setattr(_video, "available", lambda: False)
+    with pytest.raises(
+        ValueError, match=r"'observation.images.front' is stored as video.*pip install av.*--drop"
+    ):
         read_lerobot(tmp_path / "lr")
     episodes, _ = read_lerobot(tmp_path / "lr", drop=["observation.images.front"])
     assert "front_rgb" not in episodes[0]
@@ -554,3 +563,101 @@ def test_flipped_byte_in_an_exported_data_file_fails_its_page_checksum(exported,
     data.write_bytes(bytes(raw))
     with pytest.raises(ValueError, match=r"data/chunk-000/file-000\.parquet cannot be read.*CRC"):
         read_lerobot(lr)
+
+
+def _write_mp4(path, frames: np.ndarray, fps: int) -> None:
+    """LeRobot's camera files: one mp4 holding several episodes one after another (h264,
+    lossless here: crf 0, 4:4:4)."""
+    av = pytest.importorskip("av")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as c:
+        stream = c.add_stream("libx264", rate=fps)
+        stream.height, stream.width = frames.shape[1:3]
+        stream.pix_fmt = "yuv444p"
+        stream.options = {"crf": "0"}
+        for img in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(packet)
+        for packet in stream.encode():
+            c.mux(packet)
+
+
+def _video_dataset(root, h=16, w=16):
+    """_foreign's dataset plus a wrist camera as video, in LeRobot v3's layout:
+    videos/observation.images.wrist/chunk-000/file-000.mp4 with both episodes, meta/episodes
+    naming each episode's file and from_timestamp."""
+    state, action, _ = _foreign(root)
+    n, fps = len(state), 30
+    yy, xx = np.mgrid[0:h, 0:w]
+    frames = np.stack(
+        [
+            np.stack([(xx * 12 + 9 * t) % 256, (yy * 12) % 256, np.full_like(xx, 20 * t)], -1)
+            for t in range(n)
+        ]
+    ).astype(np.uint8)
+    _write_mp4(root / "videos/observation.images.wrist/chunk-000/file-000.mp4", frames, fps)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["video_path"] = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    info["features"]["observation.images.wrist"] = {
+        "dtype": "video",
+        "shape": [h, w, 3],
+        "names": ["height", "width", "channels"],
+        "info": {"video.codec": "h264", "video.fps": fps},
+    }
+    (root / "meta/info.json").write_text(json.dumps(info))
+    episodes = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
+    col = "videos/observation.images.wrist/"
+    for name, values in [
+        ("chunk_index", [0, 0]),
+        ("file_index", [0, 0]),
+        ("from_timestamp", [0.0, 5 / fps]),
+        ("to_timestamp", [5 / fps, 9 / fps]),
+    ]:
+        episodes = episodes.append_column(col + name, pa.array(values))
+    pq.write_table(episodes, root / "meta/episodes/chunk-000/file-000.parquet")
+    return frames
+
+
+def test_video_feature_decoded_resized_and_trained(tmp_path):
+    """A camera stored as video (most Hub datasets) is decoded with PyAV into wrist_rgb (it was
+    refused, asking for --drop), resized on request, and dp trains on it."""
+    pytest.importorskip("av")
+    from equimanip.commands.train import Args as TrainArgs
+    from equimanip.commands.train import main as train
+
+    root = tmp_path / "lr"
+    frames = _video_dataset(root)
+    episodes, _ = read_lerobot(root, drop=["observation.images.top"])
+    got = np.concatenate([e["wrist_rgb"] for e in episodes])
+    assert got.shape == frames.shape and got.dtype == np.uint8
+    assert np.abs(got.astype(int) - frames).max() <= 3  # 4:4:4 lossless up to RGB <-> YUV
+    episodes, _ = read_lerobot(root, drop=["observation.images.top"], video_size=(84, 84))
+    assert episodes[1]["wrist_rgb"].shape == (4, 84, 84, 3)
+
+    out = tmp_path / "s.zarr"
+    args = ImportLeRobot(src=root, out=out, drop=("observation.images.top",), video_size="84,84")
+    assert dataset_import.main(args) == 0
+    assert ReplayStore.open(out).spec("wrist_rgb") == (np.dtype(np.uint8), (84, 84, 3))
+    sets = ('obs_keys=["agent_pos","wrist_rgb"]', "horizon=4", "n_action_steps=2")
+    run = tmp_path / "run"
+    train_args = TrainArgs(
+        policy="dp",
+        data=out,
+        out=run,
+        steps=10,
+        device="cpu",
+        progress=False,
+        preset="tiny",
+        set=sets,
+        batch_size=2,
+        warmup=1,
+    )
+    assert train(train_args) == 0
+
+    # a truncated video: the missing frame is named
+    file = root / "videos/observation.images.wrist/chunk-000/file-000.mp4"
+    _write_mp4(file, frames[:7], 30)
+    with pytest.raises(
+        ValueError, match=r"'observation.images.wrist', episode 1, frame 2: no frame"
+    ):
+        read_lerobot(root, drop=["observation.images.top"])

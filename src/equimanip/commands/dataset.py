@@ -50,12 +50,28 @@ class ImportLeRobot:
     # observe it)
     gravity: str | None = None
     rename: tuple[str, ...] = ()  # FEATURE=KEY, e.g. observation.state=joint_state
-    drop: tuple[str, ...] = ()  # features left out (mp4 video cameras are not decoded)
+    drop: tuple[str, ...] = ()  # features left out
+    # H,W to resize video frames to while decoding (e.g. 84,84, the policies' wrist image size);
+    # default: the size in the mp4 files
+    video_size: str | None = None
     overwrite: bool = False  # replace the zarr store at out
 
     def __post_init__(self) -> None:
         parse_gravity(self.gravity)
         parse_renames(self.rename)
+        _parse_size(self.video_size)
+
+
+def _parse_size(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        h, w = (int(p) for p in text.replace("x", ",").split(","))
+    except ValueError as e:
+        raise ValueError(f"video_size={text!r} must be H,W (e.g. 84,84)") from e
+    if h < 1 or w < 1:
+        raise ValueError(f"video_size={text!r} must be two positive sizes H,W")
+    return h, w
 
 
 @dataclass(kw_only=True)
@@ -146,6 +162,7 @@ def run_import(args: ImportLeRobot | ImportRobomimic | ImportZarr) -> int:
             drop=args.drop,
             gravity=parse_gravity(args.gravity),
             notes=notes,
+            video_size=_parse_size(args.video_size),
         )
         for note in notes:
             print(f"import: note: {note}", file=sys.stderr)

@@ -39,9 +39,9 @@ Choices where the format leaves one open (each following what LeRobot's reader d
 
 - Camera frames are ``dtype: "image"``: PNG bytes inside the parquet, in the ``{bytes, path}``
   struct of ``datasets.Image``, which LeRobot decodes as it is. Not ``"video"`` (LeRobot's
-  default, mp4 files): encoding and decoding video needs a codec library this project does not
-  depend on, and PNG is lossless, so the round trip is exact. Importing a dataset with video
-  features asks for ``--drop`` on them.
+  default, mp4 files): PNG is lossless, so the round trip is exact, and the export needs no
+  video encoder. Video features of a dataset to import are decoded with PyAV
+  (:mod:`equimanip.data._video`).
 - N-D features (point clouds (N, C)) are nested fixed-size lists; ``datasets`` casts them to the
   ``Array2D`` that LeRobot's ``get_hf_features_from_features`` declares for a 2-D shape. 1-D
   features are fixed-size lists (its ``Sequence(length=n)``), shape-(1,) features plain scalars.
@@ -71,6 +71,7 @@ from typing import Any
 
 import numpy as np
 
+from . import _video
 from ._atomic import replace_dir, temp_sibling
 from ._convert import add_gravity, check_out
 from .store import ReplayStore
@@ -552,16 +553,22 @@ def read_lerobot(
     drop: Iterable[str] = (),
     gravity: np.ndarray | None = None,
     notes: list[str] | None = None,
+    video_size: tuple[int, int] | None = None,
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
     """Read a LeRobot v3 dataset directory into ``(episodes, meta)`` for :func:`write_store`.
 
     Args:
         rename: ``{feature: store key}`` overriding the default mapping (module docstring).
-        drop: features to leave out (e.g. mp4 video cameras, which are not decoded).
+        drop: features to leave out.
         gravity: a constant unit gravity direction (3,) added as the ``gravity`` key.
         notes: if given, a line is appended for each feature not imported because it holds no
             numbers (LeRobot 0.6's ``language`` annotations, audio, a text feature not used as
             the instructions), and for a text feature used as the instructions.
+        video_size: (H, W) to resize video frames to while decoding (e.g. a policy's image
+            size); default their size in the files.
+
+    Video features (mp4 files under ``videos/``) are decoded with PyAV (``pip install av``)
+    into uint8 (T, H, W, 3) arrays, e.g. ``observation.images.wrist`` -> ``wrist_rgb``.
 
     Text features (dtype ``string``) are instructions where the dataset has no
     ``meta/tasks.parquet`` and the text is one string per episode; other non-numeric features
@@ -589,7 +596,9 @@ def read_lerobot(
     notes = [] if notes is None else notes
     text, skipped = _non_numeric(features, plan, ours, rename, drop, where)
     notes.extend(skipped)
-    columns = [*plan, "episode_index", "frame_index", "index", "task_index"]
+    video = [f for f in plan if features[f]["dtype"] == "video"]  # mp4 files, not parquet
+    columns = [*(f for f in plan if f not in video), "episode_index", "frame_index", "index"]
+    columns.append("task_index")
     frames = _read_frames(pa, pq, root, columns, plan, where)
     order = np.argsort(frames["index"], kind="stable")
     frames = {k: v[order] for k, v in frames.items()}
@@ -621,8 +630,19 @@ def read_lerobot(
             for f in text
         )
     episodes = [
-        {key: frames[feature][a:b] for feature, (key, _, _) in plan.items()} for a, b in bounds
+        {key: frames[feature][a:b] for feature, (key, _, _) in plan.items() if feature not in video}
+        for a, b in bounds
     ]
+    if video:
+        rows = _episode_rows(pq, root, where)
+        lengths = [b - a for a, b in bounds]
+        for feature in video:
+            key, _, shape = plan[feature]
+            clips = _video.decode_video_feature(
+                root, info, feature, rows, ids, lengths, shape, video_size, where
+            )
+            for ep, clip in zip(episodes, clips):
+                ep[key] = clip
     add_gravity(episodes, gravity, where)
     if ours is not None:
         attrs = dict(ours.get("attrs") or {})
@@ -708,14 +728,14 @@ def _import_plan(features, ours, rename, drop, where) -> dict[str, tuple[str, st
             kind = str(ft["dtype"])
             if kind in _TEXT or kind in _SKIPPED or not _numeric(kind) and kind not in _ARRAYS:
                 continue  # text and other non-numeric columns: see _non_numeric
-            dtype = "uint8" if kind == "image" else kind
+            dtype = "uint8" if kind in _ARRAYS else kind
             plan[feature] = (rename.get(feature, _default_key(feature)), dtype, tuple(ft["shape"]))
     for feature in plan:
-        if features[feature]["dtype"] == "video":
+        if features[feature]["dtype"] == "video" and not _video.available():
             raise ValueError(
-                f"{where}: feature {feature!r} is stored as video (mp4 "
-                "files), which equimanip does not decode: leave it out with --drop "
-                f"{feature}, or convert it to image frames first"
+                f"{where}: feature {feature!r} is stored as video (mp4 files), which needs "
+                "PyAV to decode (pip install av): install it, or leave the feature out with "
+                f"--drop {feature}"
             )
     keys = [k for k, _, _ in plan.values()]
     dup = sorted({k for k in keys if keys.count(k) > 1})
@@ -910,6 +930,21 @@ def _episode_runs(frames: dict[str, np.ndarray], where: str) -> tuple[list[int],
                 "repeated frames)"
             )
     return starts, ids
+
+
+def _episode_rows(pq, root: Path, where: str) -> dict[int, dict[str, Any]]:
+    """Every row of meta/episodes, by episode index."""
+    rows: dict[int, dict[str, Any]] = {}
+    for f in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        try:
+            table = pq.read_table(str(f)).to_pylist()
+        except Exception as e:
+            raise ValueError(
+                f"{where}: {f.relative_to(root).as_posix()} cannot be read "
+                f"({type(e).__name__}: {e})"
+            ) from e
+        rows.update({int(r["episode_index"]): r for r in table})
+    return rows
 
 
 def _check_episode_table(pq, root: Path, ids, bounds, where: str) -> None:
