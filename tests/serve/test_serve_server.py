@@ -94,10 +94,21 @@ def test_act_and_infer_match_local_inference_with_the_same_seed(served, tiny_run
     np.testing.assert_array_equal(chunk, want.numpy())
 
 
-def test_connections_never_share_state(served, tiny_run):
+@pytest.mark.parametrize("max_batch", [8, 1])
+def test_connections_never_share_state(tiny_run, max_batch):
     """Eight clients step interleaved episodes at once, each with its own seed and frames;
-    each gets exactly what it gets alone, and one client's reset leaves the others' alone."""
-    _, url = served
+    each gets what it gets alone (bit for bit without batching, to float32 rounding when its
+    chunks were sampled in batches with other clients'), and one client's reset leaves the
+    others' alone."""
+    server = PolicyServer.from_run(tiny_run, max_batch=max_batch)
+    with serve_in_thread(server) as url:
+        _connections_never_share_state(url, tiny_run, max_batch)
+    assert (server.batched_forwards > 0) == (max_batch > 1), server.stats
+
+
+def _connections_never_share_state(url, tiny_run, max_batch):
+    same = (np.testing.assert_array_equal if max_batch == 1 else
+            lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5))  # fmt: skip
     frames = {i: _frames(12, seed=i) for i in range(8)}
     want = {i: _local_actions(tiny_run, 100 + i, frames[i]) for i in range(8)}
     got: dict[int, list] = {i: [] for i in range(8)}
@@ -125,7 +136,7 @@ def test_connections_never_share_state(served, tiny_run):
         t.join(60)
     assert not errors, errors
     for i in range(8):
-        np.testing.assert_array_equal(np.stack(got[i]), want[i])
+        same(np.stack(got[i]), want[i])
     with PolicyClient(url) as client:  # reset starts the episode over: same actions again
         for _ in range(2):
             client.reset(seed=100)

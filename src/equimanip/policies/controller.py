@@ -67,6 +67,16 @@ class ChunkedController:
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:
         """One unbatched observation frame ``{key: array (...)}`` -> action (action_dim,)
         float32, world frame. Extra keys are ignored; a missing key raises ValueError."""
+        batch = self.begin_act(obs)
+        return self.end_act(None if batch is None else self._predict(batch))
+
+    # ``act`` in two halves, for a caller that runs the prediction itself (the policy server
+    # predicts the chunks of several controllers in one batched forward): ``begin_act(obs)``
+    # records the frame and returns the policy's input when a chunk is due, else None;
+    # ``end_act(chunk)`` takes ``predict_action(batch, generator=self.generator)`` (or None)
+    # and returns the action. ``act(obs)`` is ``end_act(predict(begin_act(obs)))``.
+    def begin_act(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor] | None:
+        """Record one frame; ``{key: (1, n_obs_steps, ...)}`` if the queue is empty."""
         device = next(self.policy.buffers()).device
         frame = {}
         for k in self.obs_keys:
@@ -83,14 +93,23 @@ class ChunkedController:
                 self._history.append(frame)
         else:
             self._history.append(frame)
-        if not self._queue:
-            batch = {k: torch.stack([f[k] for f in self._history])[None] for k in self.obs_keys}
-            was_training = self.policy.training
-            self.policy.eval()
-            with torch.no_grad():
-                chunk = self.policy.predict_action(batch, generator=self.generator)
-            self.policy.train(was_training)
+        if self._queue:
+            return None
+        return {k: torch.stack([f[k] for f in self._history])[None] for k in self.obs_keys}
+
+    def end_act(self, chunk: torch.Tensor | None) -> np.ndarray:
+        """The action to execute now; ``chunk`` (1, horizon, action_dim) is the prediction on
+        :meth:`begin_act`'s batch (None when it returned None)."""
+        if chunk is not None:
             chunk = chunk[0, self.action_start : self.action_start + self.n_action_steps]
             self._queue.extend(chunk.detach().to("cpu", torch.float32).numpy())
             self.n_predictions += 1
         return self._queue.popleft()
+
+    def _predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        was_training = self.policy.training
+        self.policy.eval()
+        with torch.no_grad():
+            chunk = self.policy.predict_action(batch, generator=self.generator)
+        self.policy.train(was_training)
+        return chunk

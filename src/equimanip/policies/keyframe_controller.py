@@ -148,6 +148,7 @@ class KeyframeController:
         self._segment: list[tuple[np.ndarray, np.ndarray]] = []  # poses still to command
         self._held = 0  # ticks the current keyframe has been held
         self._prev_opening: float | None = None
+        self._opening: float | None = None  # the frame between begin_act and end_act
 
     def reset(self) -> None:
         """Start a new episode: forget the plan, the scale and the count; reset the policy."""
@@ -158,18 +159,37 @@ class KeyframeController:
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:
         """One unbatched frame (``agent_pos`` (13,), the policy's keys, ``instruction``) ->
         action (10,) float32, world frame. A missing key raises ValueError naming it."""
+        batch = self.begin_act(obs)
+        return self.end_act(None if batch is None else self._predict_batch(batch))
+
+    # ``act`` in two halves, for a caller that runs the prediction itself (the policy server
+    # predicts the keyframes of several controllers in one batched forward): ``begin_act``
+    # returns the policy's input when a keyframe is due, else None; ``end_act`` takes
+    # ``predict_action(batch, generator=self.generator)`` (or None) and returns the action.
+    def begin_act(self, obs: Mapping[str, Any]) -> dict[str, Any] | None:
+        """Read one frame; the policy's input ``{key: (1, 1, ...), "instruction": [str]}`` if
+        the next keyframe is due now, else None."""
         agent = _array(obs, "agent_pos", (13,))
         hand_pos, hand_rot = agent[:3], agent[3:12].reshape(3, 3)
         opening = float(agent[12])
         if self._pos is None:  # the episode's first frame: start from where the hand is
             self.scale = self._measure_scale(obs)
             self._pos, self._rot = hand_pos.copy(), _orthonormal(hand_rot)
+        batch = None
         if not self._segment and self._settled(hand_pos, hand_rot, opening):
             if self.n_predictions >= self.max_keyframes:
                 self.budget_exhausted = True
             else:
-                self._plan(self._predict(obs))
-        self._prev_opening = opening
+                batch = self._policy_input(obs)
+        self._opening = opening
+        return batch
+
+    def end_act(self, out: torch.Tensor | None) -> np.ndarray:
+        """The action to execute now; ``out`` (1, 1, 10) is the prediction on
+        :meth:`begin_act`'s batch (None when it returned None)."""
+        if out is not None:
+            self._plan(self._keyframe(out))
+        self._prev_opening = self._opening
         if self._segment:
             self._pos, self._rot = self._segment.pop(0)
         else:
@@ -212,7 +232,7 @@ class KeyframeController:
         self._grip = float(np.clip(keyframe[9], -1.0, 1.0))
         self._held = 0
 
-    def _predict(self, obs: Mapping[str, Any]) -> np.ndarray:
+    def _policy_input(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         device = next(self.policy.buffers(), torch.empty(0)).device
         batch: dict[str, Any] = {}
         for k in self.obs_keys:
@@ -227,11 +247,17 @@ class KeyframeController:
         text = self.instruction if self.instruction is not None else obs.get("instruction")
         if text is not None:
             batch["instruction"] = [str(text)]
+        return batch
+
+    def _predict_batch(self, batch: dict[str, Any]) -> torch.Tensor:
         was_training = self.policy.training
         self.policy.eval()
         with torch.no_grad():
             out = self.policy.predict_action(batch, generator=self.generator)
         self.policy.train(was_training)
+        return out
+
+    def _keyframe(self, out: torch.Tensor) -> np.ndarray:
         if tuple(out.shape) != (1, 1, 10):
             raise ValueError(
                 f"KeyframeController: predict_action returned shape {tuple(out.shape)}; a "

@@ -7,10 +7,13 @@ Each request is one ``infer`` (an observation window -> a sampled chunk: one cal
 policy), so local and remote rows time the same work: ``local`` calls ``predict_action`` in
 this process; ``remote`` rows send the window over loopback to an ``equimanip serve`` started
 in a subprocess (``--in-process``: a thread of this one) with the same torch threads, from 1
-client and from ``--clients`` clients at once (each its own connection and thread). Latency
-is per request as the caller sees it; throughput is requests per second of wall clock. Without
-``--run``, an untrained policy of ``--policy`` / ``--preset`` is saved to a temporary run (the
-time per call does not depend on the weights).
+client and from ``--clients`` clients at once (each its own connection and thread), first to
+a server that runs every request alone (``--max-batch 1``: one inference at a time), then to
+one that batches the requests of different clients (``--max-batch``, ``--batch-window-ms``);
+its row names the batches it formed (from the server's ``stats``). Latency is per request as
+the caller sees it; throughput is requests per second of wall clock. Without ``--run``, an
+untrained policy of ``--policy`` / ``--preset`` is saved to a temporary run (the time per call
+does not depend on the weights).
 """
 
 from __future__ import annotations
@@ -44,7 +47,8 @@ class Args:
     run: a run to serve (default: an untrained --policy at --preset, saved to a temporary
     run); clients: concurrent connections of the last row; seconds: per row; threads: torch
     threads, locally and in the server (default: the server's, half the cores, at most 4);
-    n_points: cloud size of the observations; in_process: serve from a thread of this
+    n_points: cloud size of the observations; max_batch, batch_window_ms: the batching
+    server's settings (its row; max_batch 1 skips it); in_process: serve from a thread of this
     process instead of a subprocess; json: print the rows as JSON.
     """
 
@@ -55,6 +59,8 @@ class Args:
     seconds: float = 10.0
     threads: int | None = None
     n_points: int = 1024
+    max_batch: int = 8
+    batch_window_ms: float = 5.0
     in_process: bool = False
     json: bool = False
 
@@ -67,6 +73,10 @@ class Args:
             raise ValueError(f"threads={self.threads} must be >= 1 (or unset: the cores)")
         if self.n_points < 1:
             raise ValueError(f"n_points={self.n_points} must be >= 1")
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch={self.max_batch} must be >= 1 (1: no batched row)")
+        if not 0 <= self.batch_window_ms <= 1000:
+            raise ValueError(f"batch_window_ms={self.batch_window_ms} must be in [0, 1000]")
         if self.preset not in ("tiny", "cpu", "paper"):
             raise ValueError(f"preset={self.preset!r} must be tiny, cpu or paper")
 
@@ -117,6 +127,7 @@ def _row(label: str, clients: int, latencies: list[float], wall: float) -> dict[
         "p50_ms": float(np.percentile(ms, 50)),
         "p99_ms": float(np.percentile(ms, 99)),
         "throughput_per_s": len(ms) / wall,
+        "mean_batch": 1.0,
     }
 
 
@@ -138,13 +149,16 @@ def _local(run: Path, window: dict, seconds: float) -> dict[str, Any]:
     return _row("local (in process)", 1, lat, time.perf_counter() - t0)
 
 
-def _remote(url: str, window: dict, clients: int, seconds: float) -> dict[str, Any]:
+def _remote(
+    url: str, window: dict, clients: int, seconds: float, label: str = "remote (loopback)"
+) -> dict[str, Any]:
     from .client import PolicyClient
 
     conns = [PolicyClient(url) for _ in range(clients)]
     for c in conns:
         c.reset(seed=0)
         c.infer(window)  # warm-up
+    before = conns[0].request({"type": "stats"}, "stats")
     lat: list[list[float]] = [[] for _ in range(clients)]
     errors: list[BaseException] = []
     start = threading.Barrier(clients + 1)
@@ -169,24 +183,34 @@ def _remote(url: str, window: dict, clients: int, seconds: float) -> dict[str, A
     for th in threads:
         th.join()
     wall = time.perf_counter() - t0
+    after = conns[0].request({"type": "stats"}, "stats") if not errors else before
     for c in conns:
         c.close()
     if errors:
         raise errors[0]
-    return _row("remote (loopback)", clients, [x for xs in lat for x in xs], wall)
+    row = _row(label, clients, [x for xs in lat for x in xs], wall)
+    forwards = after["forwards"] - before["forwards"]
+    if forwards > 0:  # requests per call of the policy (the last requests may still run)
+        row["mean_batch"] = (after["requests"] - before["requests"] - 1) / forwards
+    return row
 
 
 @contextlib.contextmanager
-def _server(run: Path, threads: int, in_process: bool) -> Iterator[str]:
+def _server(
+    run: Path, threads: int, in_process: bool, max_batch: int = 1, window_ms: float = 5.0
+) -> Iterator[str]:
     if in_process:
         from .server import PolicyServer, serve_in_thread
 
-        with serve_in_thread(PolicyServer.from_run(run, threads=threads)) as url:
+        server = PolicyServer.from_run(run, threads=threads, max_batch=max_batch,
+                                       batch_window_ms=window_ms)  # fmt: skip
+        with serve_in_thread(server) as url:
             yield url
         return
     cmd = [sys.executable, "-m", "equimanip.serve.cli", "--run", str(run), "--port", "0",
-           "--threads", str(threads)]  # fmt: skip
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+           "--threads", str(threads), "--max-batch", str(max_batch),
+           "--batch-window-ms", str(window_ms)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         lines = []
         for line in proc.stderr:  # its first line names the URL once it listens
@@ -211,10 +235,15 @@ def bench(
     seconds: float = 10.0,
     threads: int | None = None,
     n_points: int = 1024,
+    max_batch: int = 8,
+    batch_window_ms: float = 5.0,
     in_process: bool = False,
 ) -> dict[str, Any]:
-    """Rows ``{mode, clients, requests, p50_ms, p99_ms, throughput_per_s}`` for local
-    inference, 1 remote client and ``clients`` remote clients, plus the machine they ran on."""
+    """Rows ``{mode, clients, requests, p50_ms, p99_ms, throughput_per_s, mean_batch}`` for
+    local inference, 1 remote client and ``clients`` remote clients of a server that runs
+    every request alone, and ``clients`` clients of a batching server (``max_batch`` > 1 and
+    ``clients`` > 1), plus the machine they ran on; ``batched_speedup``: the batching row's
+    throughput over the unbatched row's with the same clients (None without both)."""
     import torch
 
     from equimanip.eval import load_for_eval
@@ -231,10 +260,16 @@ def bench(
         meta = PolicyServer(*load_for_eval(path)).metadata
         window = _window(meta, n_points)
         rows = [_local(path, window, seconds)]
-        with _server(path, threads, in_process) as url:
+        with _server(path, threads, in_process) as url:  # one inference at a time
             rows.append(_remote(url, window, 1, seconds))
             if clients > 1:
                 rows.append(_remote(url, window, clients, seconds))
+        if clients > 1 and max_batch > 1:
+            with _server(path, threads, in_process, max_batch, batch_window_ms) as url:
+                rows.append(_remote(url, window, clients, seconds, "remote, batched"))
+    speedup = None
+    if rows[-1]["mode"] == "remote, batched":
+        speedup = rows[-1]["throughput_per_s"] / rows[-2]["throughput_per_s"]
     return {
         "policy": meta["policy"] + ("" if run is not None else f" ({preset}, untrained)"),
         "n_points": n_points if _has_points(meta) else None,
@@ -243,7 +278,10 @@ def bench(
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average "
         + "/".join(f"{x:.1f}" for x in os.getloadavg()),
         "seconds_per_row": seconds,
+        "max_batch": max_batch,
+        "batch_window_ms": batch_window_ms,
         "rows": rows,
+        "batched_speedup": speedup,
     }
 
 
@@ -252,14 +290,18 @@ def markdown(res: dict[str, Any]) -> str:
         f"{res['policy']}, {res['n_points']} points, torch threads {res['torch_threads']}, "
         f"server in a {res['server']}; {res['machine']}; {res['seconds_per_row']:g} s per row",
         "",
-        "| mode | clients | requests | p50 ms | p99 ms | requests/s |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| mode | clients | requests | p50 ms | p99 ms | requests/s | requests per forward |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in res["rows"]:
         lines.append(
             f"| {r['mode']} | {r['clients']} | {r['requests']} | {r['p50_ms']:.1f} | "
-            f"{r['p99_ms']:.1f} | {r['throughput_per_s']:.1f} |"
+            f"{r['p99_ms']:.1f} | {r['throughput_per_s']:.1f} | {r['mean_batch']:.2f} |"
         )
+    if res.get("batched_speedup") is not None:
+        lines += ["", f"batched / unbatched throughput, {res['rows'][-1]['clients']} clients: "
+                  f"{res['batched_speedup']:.2f}x (max batch {res['max_batch']}, window "
+                  f"{res['batch_window_ms']:g} ms)"]  # fmt: skip
     return "\n".join(lines)
 
 
@@ -272,6 +314,8 @@ def main(args: Args) -> int:
         seconds=args.seconds,
         threads=args.threads,
         n_points=args.n_points,
+        max_batch=args.max_batch,
+        batch_window_ms=args.batch_window_ms,
         in_process=args.in_process,
     )
     print(json.dumps(res, indent=1) if args.json else markdown(res))

@@ -45,10 +45,12 @@ class Args:
     $EQUIMANIP_SERVE_TOKEN; prefer the variable: arguments are visible to other users);
     device: cpu or cuda[:i]; threads: torch threads for inference (default: half the cores,
     at most 4: threads that compete with other work for the cores slow every call);
-    max_message_mb: larger requests are answered with an error; ready_file: once listening,
-    write {"host", "port", "url", "pid"} there as JSON (atomically; removed on a clean stop),
-    for a supervisor that started the server with --port 0; verbose: log every connection and
-    refused request.
+    max_message_mb: larger requests are answered with an error; max_batch: the most requests
+    of different connections run as one batched forward of the policy (1: each alone);
+    batch_window_ms: the most a request waits for others to batch with; ready_file: once
+    listening, write {"host", "port", "url", "pid"} there as JSON (atomically; removed on a
+    clean stop), for a supervisor that started the server with --port 0; verbose: log every
+    connection and refused request.
     """
 
     run: Path
@@ -58,6 +60,8 @@ class Args:
     device: str = "cpu"
     threads: int | None = None
     max_message_mb: float = 16.0
+    max_batch: int = 8
+    batch_window_ms: float = 5.0
     ready_file: Path | None = None
     verbose: bool = False
 
@@ -71,6 +75,10 @@ class Args:
             raise ValueError(f"threads={self.threads} must be >= 1 (or unset: the cores)")
         if not self.max_message_mb * 2**20 >= 1024:
             raise ValueError(f"max_message_mb={self.max_message_mb} must be >= 0.001")
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch={self.max_batch} must be >= 1 (1: no batching)")
+        if not 0 <= self.batch_window_ms <= 1000:
+            raise ValueError(f"batch_window_ms={self.batch_window_ms} must be in [0, 1000]")
         if self.token == "":
             raise ValueError("token='' is empty: give a secret or leave it unset")
 
@@ -129,6 +137,8 @@ def main(args: Args) -> int:
         token=token,
         threads=threads,
         max_message_bytes=int(args.max_message_mb * 2**20),
+        max_batch=args.max_batch,
+        batch_window_ms=args.batch_window_ms,
     )
     if args.host not in _LOCAL_HOSTS and token is None:
         print(

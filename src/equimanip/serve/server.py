@@ -10,6 +10,20 @@ policy runs on ONE inference thread (requests of all clients queue there, in arr
 so the loop keeps serving pings, errors and other clients while a chunk is sampled, and the
 policy is never entered by two threads at once. torch's intra-op threads parallelise each call.
 
+Batching (``max_batch`` > 1, the default): the ``act`` steps that need a prediction (a client
+whose action queue is empty) and the ``infer`` requests of different connections that arrive
+together run as ONE ``predict_action`` on a batch of their rows. A dispatcher on the event loop
+collects them: it prepares every request that arrived (on the inference thread: the
+controller records the frame and says whether the policy must run; a step served from the
+queue is answered at once), then waits at most ``batch_window_ms`` for more (from the oldest
+row, or from the previous batch's answers when later: its clients come back together), and
+runs the rows as one forward as soon as ``max_batch`` rows are there, every open connection
+has one, or the window ends; requests that arrive meanwhile form the next batch.
+Only rows whose policy inputs have the same keys, shapes and dtypes are batched (others run
+alone), and each row's sampling noise is drawn from its own connection's generator exactly as
+when it runs alone (``_batch.py``), so batching changes no client's actions beyond float32
+rounding of the batched kernels. ``max_batch=1`` runs every request alone, as before.
+
 Bad input never ends the server nor another client's session: a message that is not msgpack,
 over ``max_message_bytes``, of an unknown type, or with observations of the wrong keys, shapes
 or dtypes is answered with an ``error`` message naming the problem, and the connection goes
@@ -45,14 +59,24 @@ from websockets.exceptions import ConnectionClosed
 
 from equimanip.eval import controller_for, load_for_eval
 
+from ._batch import NotRowwise, predict_rows, signature
 from ._spec import TEXT_KEYS, check_observation, obs_spec
 from .protocol import PROTOCOL_VERSION, ProtocolError, pack, unpack
 
-__all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "PolicyServer", "default_threads", "serve_in_thread"]
+__all__ = [
+    "DEFAULT_BATCH_WINDOW_MS",
+    "DEFAULT_MAX_BATCH",
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "PolicyServer",
+    "default_threads",
+    "serve_in_thread",
+]
 
 log = logging.getLogger("equimanip.serve")
 
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
+DEFAULT_MAX_BATCH = 8  # rows of one batched forward
+DEFAULT_BATCH_WINDOW_MS = 5.0  # the most a row waits for others (a tenth of a small chunk)
 TRANSPORT_FACTOR = 4  # frames up to this many times max_message_bytes get an error reply
 RUN_KEYS = ("task", "setting", "n_points", "table_points", "gripper_points", "point_rgb")
 _MAX_SEED = 2**63 - 1
@@ -112,6 +136,35 @@ class _Session:
 
     def close(self) -> None:
         self.controller = self.generator = None
+
+
+class _Job:
+    """One ``act`` / ``infer`` request on its way through the dispatcher: prepared on the
+    inference thread into a ``reply`` or a policy input ``row`` (with its generator), then,
+    for a row, predicted in a batch and finished into a ``reply``; or an ``error``."""
+
+    __slots__ = ("session", "kind", "obs", "future", "t0", "ctrl", "row", "generator",
+                 "before", "reply", "error")  # fmt: skip
+
+    def __init__(self, session: _Session, kind: str, obs: dict, future: asyncio.Future,
+                 t0: float) -> None:  # fmt: skip
+        self.session, self.kind, self.obs, self.future, self.t0 = session, kind, obs, future, t0
+        self.ctrl: Any = None
+        self.row: dict[str, Any] | None = None
+        self.generator: torch.Generator | None = None
+        self.before: int | None = None
+        self.reply: dict | None = None
+        self.error: BaseException | None = None
+
+    def resolve(self) -> None:
+        """Hand the reply (or error) to the request's handler, unless it is gone."""
+        if not self.future.done():  # done: the handler was cancelled (the server stops)
+            if self.error is not None:
+                self.future.set_exception(self.error)
+            else:
+                self.future.set_result(self.reply)
+        # the dispatcher's locals may outlive the request: keep no session alive
+        self.session = self.ctrl = self.obs = self.row = self.generator = None
 
 
 def _peer(ws: Any) -> str:
@@ -186,6 +239,9 @@ class PolicyServer:
             is answered with an ``unauthorized`` error and closed (close code 1008).
         max_message_bytes: larger requests are answered with a ``too_large`` error.
         threads: torch intra-op threads of the inference thread (None: torch's setting).
+        max_batch: the most rows of one batched forward (1: every request runs alone).
+        batch_window_ms: the most a request that needs the policy waits for requests of
+            other connections to batch with (none when every open connection has one).
 
     Use :meth:`from_run`, then ``await server.serve(host, port)`` (blocks) or
     :func:`serve_in_thread` (a background thread, for notebooks and tests).
@@ -199,7 +255,13 @@ class PolicyServer:
         token: str | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         threads: int | None = None,
+        max_batch: int = DEFAULT_MAX_BATCH,
+        batch_window_ms: float = DEFAULT_BATCH_WINDOW_MS,
     ) -> None:
+        if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
+            raise ValueError(f"max_batch={max_batch!r} must be an integer >= 1 (1: no batching)")
+        if not (isinstance(batch_window_ms, (int, float)) and 0 <= batch_window_ms <= 1000):
+            raise ValueError(f"batch_window_ms={batch_window_ms!r} must be in [0, 1000]")
         if threads is not None and threads < 1:
             raise ValueError(f"threads={threads} must be >= 1 (or None: torch's setting)")
         if max_message_bytes < 1024:
@@ -231,6 +293,8 @@ class PolicyServer:
             "equivariance_group": getattr(type(policy), "equivariance_group", None),
             "run": {k: self.info.get(k) for k in RUN_KEYS},
             "max_message_bytes": self.max_message_bytes,
+            "max_batch": int(max_batch),
+            "batch_window_ms": float(batch_window_ms),
         }
         self._metadata_bytes = pack(self.metadata)
         self.threads = threads
@@ -238,6 +302,13 @@ class PolicyServer:
         self._active: set[_Session] = set()
         self._alive: weakref.WeakSet[_Session] = weakref.WeakSet()
         self.requests = self.errors = self.connections_total = 0
+        self.max_batch, self.batch_window = int(max_batch), float(batch_window_ms) / 1e3
+        # predict_action calls; those on 2+ rows, and their rows; the largest batch
+        self.forwards = self.batched_forwards = self.batched_rows = self.largest_batch = 0
+        self._rowwise = True  # False once the policy's noise proved not splittable by row
+        self._pending: list[_Job] = []  # arrived, not yet prepared
+        self._wake: asyncio.Event | None = None
+        self._dispatcher: asyncio.Task | None = None
         self._server: Server | None = None
 
     @classmethod
@@ -259,6 +330,21 @@ class PolicyServer:
         return len(self._alive)
 
     @property
+    def stats(self) -> dict[str, Any]:
+        """Counters since start: requests, errors, connections, and the policy's forwards
+        (``forwards``; ``batched_forwards`` of 2+ rows, holding ``batched_rows`` rows; the
+        ``largest_batch``). Also the reply to a ``stats`` request."""
+        return {
+            "requests": self.requests,
+            "errors": self.errors,
+            "connections": self.connections_total,
+            "forwards": self.forwards,
+            "batched_forwards": self.batched_forwards,
+            "batched_rows": self.batched_rows,
+            "largest_batch": self.largest_batch,
+        }
+
+    @property
     def port(self) -> int:
         if self._server is None:
             raise RuntimeError("the server is not listening")
@@ -277,12 +363,25 @@ class PolicyServer:
     def _act(self, session: _Session, obs: dict) -> dict:
         ctrl = session.controller
         before = getattr(ctrl, "n_predictions", None)
-        action = np.asarray(ctrl.act(obs), dtype=np.float32)
+        reply = self._action_reply(session, ctrl, before, ctrl.act(obs))
+        self.forwards += reply["new_chunk"]
+        return reply
+
+    def _action_reply(self, session: _Session, ctrl: Any, before: int | None,
+                      action: Any) -> dict:  # fmt: skip
         session.steps += 1
         new = before is not None and getattr(ctrl, "n_predictions", None) != before
+        action = np.asarray(action, dtype=np.float32)
         return {"type": "action", "action": action, "step": session.steps, "new_chunk": new}
 
     def _infer(self, session: _Session, obs: dict) -> dict:
+        batch = self._infer_input(session, obs)
+        with torch.no_grad():
+            chunk = self.policy.predict_action(batch, generator=session.generator)
+        self.forwards += 1
+        return self._chunk_reply(chunk)
+
+    def _infer_input(self, session: _Session, obs: dict) -> dict[str, Any]:
         if session.generator is None:  # stateless: noise drawn from a random seed, no episode
             device = next(iter(self.policy.buffers()), torch.empty(0)).device
             session.generator = torch.Generator(device).manual_seed(secrets.randbelow(_MAX_SEED))
@@ -294,9 +393,146 @@ class PolicyServer:
                 continue
             t = torch.from_numpy(v)
             batch[k] = (t.float() if t.is_floating_point() else t)[None].to(device)
-        with torch.no_grad():
-            chunk = self.policy.predict_action(batch, generator=session.generator)
+        return batch
+
+    @staticmethod
+    def _chunk_reply(chunk: torch.Tensor) -> dict:
         return {"type": "chunk", "actions": chunk[0].detach().to("cpu", torch.float32).numpy()}
+
+    # ---------------------------------------------------------------- batching
+    def _prepare(self, jobs: list[_Job]) -> None:
+        """(inference thread) Each job into a reply, or a policy input row to predict."""
+        for job in jobs:
+            try:
+                session = job.session
+                if job.kind == "infer":
+                    job.row = self._infer_input(session, job.obs)
+                    job.generator = session.generator
+                    continue
+                ctrl = job.ctrl = session.controller
+                if ctrl is None:
+                    raise RuntimeError("the connection's episode is gone")
+                gen = getattr(ctrl, "generator", None)
+                if not (hasattr(ctrl, "begin_act") and isinstance(gen, torch.Generator)):
+                    job.reply = self._act(session, job.obs)  # a controller of its own: alone
+                    continue
+                job.before = ctrl.n_predictions
+                row = ctrl.begin_act(job.obs)
+                if row is None:  # from the queue
+                    job.reply = self._action_reply(session, ctrl, job.before, ctrl.end_act(None))
+                else:
+                    job.row, job.generator = row, gen
+            except Exception as err:
+                job.error, job.row = err, None
+
+    def _finish(self, job: _Job, out: torch.Tensor) -> None:
+        if job.kind == "infer":
+            job.reply = self._chunk_reply(out)
+        else:
+            action = job.ctrl.end_act(out)
+            job.reply = self._action_reply(job.session, job.ctrl, job.before, action)
+
+    def _alone(self, job: _Job) -> None:
+        self.forwards += 1
+        try:
+            with torch.no_grad():
+                out = self.policy.predict_action(job.row, generator=job.generator)
+            self._finish(job, out)
+        except Exception as err:
+            job.error = err
+
+    def _forward(self, jobs: list[_Job]) -> None:
+        """(inference thread) Predict the rows of ``jobs``: one forward per group of rows with
+        the same input signature (a group of one, or a policy whose noise is not drawn row by
+        row, runs alone, as without batching)."""
+        groups: dict[Any, list[_Job]] = {}
+        for i, job in enumerate(jobs):
+            sig = signature(job.row)
+            groups.setdefault(i if sig is None else sig, []).append(job)
+        for group in groups.values():
+            if len(group) == 1 or not self._rowwise:
+                for job in group:
+                    self._alone(job)
+                continue
+            try:
+                outs = predict_rows(self.policy, [j.row for j in group],
+                                    [j.generator for j in group])  # fmt: skip
+            except NotRowwise as err:
+                self._rowwise = False
+                log.warning("batching off: %s; every request runs alone", err)
+                outs = None
+            except Exception as err:  # one row's failure must not fail the others: rerun
+                log.info("a batch of %d rows failed (%s); running them one by one",
+                         len(group), _reason(err))  # fmt: skip
+                outs = None
+            if outs is None:
+                for job in group:
+                    self._alone(job)
+                continue
+            self.forwards += 1
+            self.batched_forwards += 1
+            self.batched_rows += len(group)
+            self.largest_batch = max(self.largest_batch, len(group))
+            for job, out in zip(group, outs):
+                try:
+                    self._finish(job, out)
+                except Exception as err:
+                    job.error = err
+
+    async def _submit(self, session: _Session, kind: str, obs: dict) -> dict:
+        loop = asyncio.get_running_loop()
+        job = _Job(session, kind, obs, loop.create_future(), loop.time())
+        self._pending.append(job)
+        self._wake.set()
+        return await job.future
+
+    async def _dispatch(self) -> None:
+        """(event loop) Prepare arriving requests, collect rows, run them in batches."""
+        loop = asyncio.get_running_loop()
+        rows: list[_Job] = []
+        answered = 0.0  # when the last batch was answered: its clients' next requests come soon
+        while True:
+            taken: list[_Job] = []
+            try:
+                if not self._pending and not rows:
+                    self._wake.clear()
+                    await self._wake.wait()
+                if self._pending:
+                    taken, self._pending = self._pending, []
+                    self._wake.clear()
+                    await loop.run_in_executor(self._executor, self._prepare, taken)
+                    for job in taken:
+                        if job.row is None:  # answered (from the queue) or refused
+                            job.resolve()
+                        else:
+                            rows.append(job)
+                    taken = []
+                    continue  # more may have arrived meanwhile
+                full = len(rows) >= min(self.max_batch, max(1, len(self._active)))
+                # the window opens with the oldest row, or with the last answers if later, so
+                # rows that queued behind a forward wait for that forward's clients to come
+                # back (else clients split into groups whose batches alternate for good)
+                wait = max(rows[0].t0, answered) + self.batch_window - loop.time()
+                if not full and wait > 0:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._wake.wait(), wait)
+                    continue
+                taken, rows = rows[: self.max_batch], rows[self.max_batch :]
+                await loop.run_in_executor(self._executor, self._forward, taken)
+                for job in taken:
+                    job.resolve()
+                taken, answered = [], loop.time()
+            except asyncio.CancelledError:
+                for job in taken + rows + self._pending:
+                    job.future.cancel()
+                raise
+            except Exception as err:  # a bug here must not hang the clients waiting
+                log.exception("the batch dispatcher failed")
+                for job in taken + rows:
+                    if job.reply is None and job.error is None:
+                        job.error = err
+                    job.resolve()
+                rows = []
 
     # ---------------------------------------------------------------- messages
     async def _call(self, fn: Callable, *args: Any) -> Any:
@@ -324,6 +560,8 @@ class PolicyServer:
         try:
             if kind == "metadata":
                 return self._metadata_bytes if rid is None else {**self.metadata, "id": rid}
+            if kind == "stats":
+                return {"type": "stats", **self.stats, **({} if rid is None else {"id": rid})}
             if kind == "reset":
                 seed = msg.get("seed")
                 if seed is None:
@@ -347,12 +585,20 @@ class PolicyServer:
                     )
                 obs = check_observation(msg.get("obs"), self.spec)
                 session.check_same_frames(obs)
-                reply = await self._call(self._act, session, obs)
+                if self._dispatcher is not None:
+                    reply = await self._submit(session, "act", obs)
+                else:
+                    reply = await self._call(self._act, session, obs)
             elif kind == "infer":
                 obs = check_observation(msg.get("obs"), self.spec, window=self.n_obs_steps)
-                reply = await self._call(self._infer, session, obs)
+                if self._dispatcher is not None:
+                    reply = await self._submit(session, "infer", obs)
+                else:
+                    reply = await self._call(self._infer, session, obs)
             else:
-                raise ValueError(f"unknown message type {kind!r} (reset, act, infer or metadata)")
+                raise ValueError(
+                    f"unknown message type {kind!r} (reset, act, infer, metadata or stats)"
+                )
         except ValueError as err:  # bad input, as the checks and the policy name it
             return _error("bad_request", str(err), kind, rid)
         except Exception as err:  # a bug or a failed device: this request fails, not the server
@@ -424,6 +670,9 @@ class PolicyServer:
             raise OSError(
                 err.errno, f"cannot listen on {host}:{port}: {err.strerror or err}"
             ) from err
+        if self.max_batch > 1:
+            self._wake = asyncio.Event()
+            self._dispatcher = asyncio.create_task(self._dispatch(), name="equimanip-batch")
         return self._server
 
     async def close(self) -> None:
@@ -432,6 +681,11 @@ class PolicyServer:
             self._server.close()
             await self._server.wait_closed()
             self._server = None
+        if self._dispatcher is not None:
+            task, self._dispatcher = self._dispatcher, None
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
         if self._executor is not None:  # waits for a request in flight, off the event loop
             ex, self._executor = self._executor, None
             await asyncio.to_thread(ex.shutdown, True)
