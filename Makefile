@@ -25,14 +25,14 @@ RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
 DP3_FLAGS := --lr 3e-4
 EQUIBOT_FLAGS := --lr 1e-3 --compile
 
-.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact
+.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact repro-tilt
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	# pinned CPU build from the local disk; pyproject says torch>=2.3 so GPU users bring their own
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -e '.[dev,video]'
 	# the viewer's browser test opens the page in Chromium (Debian's package); where it cannot be
 	# installed (no root, no apt) that one test is skipped and says why
 	command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
@@ -166,3 +166,36 @@ repro-equact: $(RUNS)/$(EQUACT_STORE).zarr
 	  $(EQ) eval --run $(RUNS)/$(EQUACT_RUN) --task $$task --settings $(EVAL_SETTINGS) \
 	    --episodes $(EQUACT_EPISODES) --workers 2 --no-progress || exit 1; \
 	done
+
+# The tilt setting on pick_place (docs/results.md, 2026-12-22): E3Flow with and without the
+# gravity input and dp3, the same step budgets as their README rows (4,459 / 6,501 steps, so a
+# loaded machine trains the same); E3Flow with gravity evaluated twice in tilt, reading the
+# world's gravity and the workspace's down axis (--gravity-obs workspace); then the curve of
+# success against the tilt angle with the expert's ceiling (docs/tilt_pick_place.png)
+TILT_EPISODES ?= 100
+CURVE_EPISODES ?= 50
+CURVE_SETTINGS := tilt:0,tilt:10,tilt:20,tilt:30,tilt:45
+E3FLOW_PP := --set noise_draws=2 image.rotation_deg=180
+repro-tilt: $(RUNS)/pick_place_10_wrist.zarr $(RUNS)/pick_place_10.zarr
+	OMP_NUM_THREADS=1 $(EQ) train --policy e3flow $(E3FLOW_RECIPE) $(E3FLOW_PP) --steps 4459 \
+	  --data $(RUNS)/pick_place_10_wrist.zarr --out $(RUNS)/e3flow_pick_place & \
+	OMP_NUM_THREADS=1 $(EQ) train --policy e3flow $(E3FLOW_RECIPE) $(E3FLOW_PP) --steps 4459 \
+	  --set 'obs_keys=["point_cloud","agent_pos","wrist_rgb"]' \
+	  --data $(RUNS)/pick_place_10_wrist.zarr --out $(RUNS)/e3flow_pick_place_nograv & \
+	OMP_NUM_THREADS=1 $(EQ) train --policy dp3 $(RECIPE) $(DP3_FLAGS) --steps 6501 \
+	  --data $(RUNS)/pick_place_10.zarr --out $(RUNS)/dp3_pick_place & wait
+	for r in e3flow_pick_place e3flow_pick_place_nograv dp3_pick_place; do \
+	  $(EQ) eval --run $(RUNS)/$$r --settings $(EVAL_SETTINGS) --episodes $(TILT_EPISODES) \
+	    --workers 2 --no-progress || exit 1; \
+	  $(EQ) eval --run $(RUNS)/$$r --settings $(CURVE_SETTINGS) --episodes $(CURVE_EPISODES) \
+	    --workers 2 --no-progress --out $(RUNS)/$$r/curve || exit 1; \
+	done
+	$(EQ) eval --run $(RUNS)/e3flow_pick_place --settings tilt --episodes $(TILT_EPISODES) \
+	  --workers 2 --no-progress --gravity-obs workspace --out $(RUNS)/e3flow_pick_place/eval_workspace
+	$(EQ) eval --run $(RUNS)/e3flow_pick_place --settings $(CURVE_SETTINGS) --gravity-obs workspace \
+	  --episodes $(CURVE_EPISODES) --workers 2 --no-progress --out $(RUNS)/e3flow_pick_place/curve_workspace
+	$(EQ) plot --expert --out docs/tilt_pick_place.png \
+	  --results "E3Flow, world gravity=$(RUNS)/e3flow_pick_place/curve/results.json" \
+	  "E3Flow, workspace axis=$(RUNS)/e3flow_pick_place/curve_workspace/results.json" \
+	  "E3Flow, no gravity=$(RUNS)/e3flow_pick_place_nograv/curve/results.json" \
+	  "dp3=$(RUNS)/dp3_pick_place/curve/results.json"
