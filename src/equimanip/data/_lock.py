@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["StoreLock", "StoreLockedError", "lock_path"]
+__all__ = ["StoreLock", "StoreLockedError", "holder_text", "lock_path", "try_flock", "write_note"]
 
 _held: dict[str, list[Any]] = {}  # lock file -> [fd, depth], this process's locks
 _guard = threading.Lock()
@@ -41,7 +41,8 @@ def lock_path(store: str | os.PathLike) -> Path:
     return store.with_name(f".{store.name}.lock")
 
 
-def _holder_text(fd: int) -> str:
+def holder_text(fd: int) -> str:
+    """Who holds the lock file open as ``fd``, from the note its holder wrote."""
     try:
         size = os.fstat(fd).st_size
         info: dict[str, Any] = json.loads(os.pread(fd, size, 0).decode() or "{}")
@@ -52,7 +53,8 @@ def _holder_text(fd: int) -> str:
     return f"pid {info['pid']} on {info.get('host', '?')}, since {info.get('started', '?')}"
 
 
-def _try_flock(fd: int) -> bool:
+def try_flock(fd: int) -> bool:
+    """Take an exclusive flock on ``fd`` without waiting; False when another holds it."""
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as e:
@@ -60,6 +62,18 @@ def _try_flock(fd: int) -> bool:
             return False
         raise
     return True
+
+
+def write_note(fd: int) -> None:
+    """Record this process (pid, host, start time, command line) in the lock file ``fd``."""
+    note = {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "argv": sys.argv,
+    }
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, (json.dumps(note) + "\n").encode(), 0)
 
 
 class StoreLock:
@@ -86,22 +100,15 @@ class StoreLock:
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
         deadline = time.monotonic() + (self.wait if wait is None else float(wait))
         try:
-            while not _try_flock(fd):
+            while not try_flock(fd):
                 if time.monotonic() >= deadline:
                     raise StoreLockedError(
                         f"dataset store {str(self.store)!r} is being written by "
-                        f"{_holder_text(fd)} (lock {key!r}): wait for that writer to end "
+                        f"{holder_text(fd)} (lock {key!r}): wait for that writer to end "
                         "(a collect, import or append), or choose another out"
                     )
                 time.sleep(0.02)
-            note = {
-                "pid": os.getpid(),
-                "host": socket.gethostname(),
-                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                "argv": sys.argv,
-            }
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, (json.dumps(note) + "\n").encode(), 0)
+            write_note(fd)
         except BaseException:
             os.close(fd)  # closing drops the flock if we took it
             raise

@@ -1,23 +1,20 @@
 """One writer per run folder: an exclusive, non-blocking ``flock`` on ``<run>/.lock``.
 
-The kernel drops a ``flock`` when its process dies (``kill -9`` included), so a lock file left by
-a killed run never blocks the next one: the file is only a name to lock plus a note of who held it
-last (pid, host, start time, command line), which a refused writer quotes. The file is never
+The mechanism is the dataset store's (``equimanip.data._lock``). The kernel drops a ``flock``
+when its process dies (``kill -9`` included), so a lock file left by a killed run never blocks
+the next one: the file is only a name to lock plus a note of who held it last (pid, host, start
+time, command line), which a refused writer quotes. The file is never
 deleted: unlinking a lock file lets two processes lock two different files of the same name.
 On a network file system ``flock`` is only as good as the server's lock support.
 """
 
 from __future__ import annotations
 
-import errno
 import fcntl
-import json
 import os
-import socket
-import sys
-import time
 from pathlib import Path
-from typing import Any
+
+from ..data._lock import holder_text, try_flock, write_note
 
 __all__ = ["LOCK_FILE", "RunLock", "RunLockedError", "ensure_unlocked"]
 
@@ -28,32 +25,11 @@ class RunLockedError(RuntimeError):
     """Another process is writing the run folder."""
 
 
-def _holder_text(fd: int) -> str:
-    try:
-        size = os.fstat(fd).st_size
-        info: dict[str, Any] = json.loads(os.pread(fd, size, 0).decode() or "{}")
-    except (OSError, ValueError):
-        info = {}
-    if not isinstance(info, dict) or "pid" not in info:
-        return "a process that has not recorded itself yet"
-    return f"pid {info['pid']} on {info.get('host', '?')}, since {info.get('started', '?')}"
-
-
 def _refusal(path: Path, fd: int) -> RunLockedError:
     return RunLockedError(
-        f"run {str(path.parent)!r} is being written by {_holder_text(fd)} (lock {str(path)!r}): "
+        f"run {str(path.parent)!r} is being written by {holder_text(fd)} (lock {str(path)!r}): "
         "wait for that run to end, or choose another out"
     )
-
-
-def _try_flock(fd: int) -> bool:
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError as e:
-        if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-            return False
-        raise
-    return True
 
 
 class RunLock:
@@ -78,16 +54,9 @@ class RunLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
         try:
-            if not _try_flock(fd):
+            if not try_flock(fd):
                 raise _refusal(self.path, fd)
-            note = {
-                "pid": os.getpid(),
-                "host": socket.gethostname(),
-                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                "argv": sys.argv,
-            }
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, (json.dumps(note) + "\n").encode(), 0)
+            write_note(fd)
         except BaseException:
             os.close(fd)  # closing drops the flock if we took it
             raise
@@ -116,7 +85,7 @@ def ensure_unlocked(run_dir: str | os.PathLike) -> None:
     except FileNotFoundError:
         return
     try:
-        if not _try_flock(fd):
+        if not try_flock(fd):
             raise _refusal(path, fd)
     finally:
         os.close(fd)  # drops the probe's flock
