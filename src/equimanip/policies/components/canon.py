@@ -21,9 +21,12 @@ velocity ``s R v``, direction ``R d``, scalar unchanged. Canonicalisation with t
 ``c`` and scale ``σ`` of the latest observed point cloud: position ``(x - c) / σ``, velocity
 ``v / σ``, direction and scalar unchanged; the canonical vectors then only rotate with R.
 
-Gravity is observed as a direction (its own key, not part of ``agent_pos``): the benchmark moves
-gravity with the scene, so it rotates like every other vector and the policy stays equivariant
-to the whole scene; it gives the network the "up" that lifting and placing are defined by.
+Gravity is observed as a direction (its own key, not part of ``agent_pos``): in ``se3`` / ``sim3``
+the benchmark moves gravity with the scene, so it rotates like every other vector and the policy
+stays equivariant to the whole scene; it gives the network the "up" that lifting and placing are
+defined by. In ``tilt`` the world's gravity does not turn with the workspace: a policy keeps the
+guarantee there only without the gravity key, or with ``gravity_obs="workspace"`` (the
+workspace's down axis; docs/benchmark.md).
 """
 
 from __future__ import annotations
