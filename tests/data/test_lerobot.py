@@ -142,6 +142,8 @@ def _foreign(root, *, action_dim=10, video=False, version="v3.0", two_tasks=Fals
     lengths = [5, 4]
     n = sum(lengths)
     state = rng.standard_normal((n, 13)).astype(np.float32)
+    q, _ = np.linalg.qr(rng.standard_normal((n, 3, 3)))  # a gripper pose: the rotation block
+    state[:, 3:12] = (q * np.sign(np.linalg.det(q))[:, None, None]).reshape(n, 9)
     action = rng.standard_normal((n, action_dim)).astype(np.float32)
     img = rng.integers(0, 256, (n, 4, 3, 3), dtype=np.uint8)
     ep = np.repeat([0, 1], lengths)

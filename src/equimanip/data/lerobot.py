@@ -554,6 +554,9 @@ def read_lerobot(
     gravity: np.ndarray | None = None,
     notes: list[str] | None = None,
     video_size: tuple[int, int] | None = None,
+    kinematics: str | os.PathLike | None = None,
+    ee_site: str | None = None,
+    gripper_joint: str | None = None,
 ) -> tuple[list[dict[str, np.ndarray]], dict[str, Any]]:
     """Read a LeRobot v3 dataset directory into ``(episodes, meta)`` for :func:`write_store`.
 
@@ -566,6 +569,19 @@ def read_lerobot(
             the instructions), and for a text feature used as the instructions.
         video_size: (H, W) to resize video frames to while decoding (e.g. a policy's image
             size); default their size in the files.
+        kinematics: a robot model (MJCF .xml or URDF) for a dataset whose state (the feature
+            imported as ``agent_pos``, ``observation.state`` by default) holds joint positions:
+            its columns are the model's hinge / slide joints in model order (then the gripper,
+            unless ``gripper_joint`` is one of them), turned into the 13-value gripper pose by
+            forward kinematics to ``ee_site`` (:class:`equimanip.data.kinematics.Kinematics`);
+            a width that does not fit the model is refused by name.
+        ee_site: the end-effector site (or body) of ``kinematics`` whose pose is ``agent_pos``.
+        gripper_joint: the model joint whose position, normalised by its range, is the finger
+            opening; default the state's last column, normalised over the dataset.
+
+    Without ``kinematics``, a 13-value state whose rotation block (values 3..11 as a row-major
+    3x3) is not a rotation (|R R^T - I| > 1e-3 or det < 0) is refused naming the episode and
+    frame: it is not the gripper pose the policies read (joint positions, most often).
 
     Video features (mp4 files under ``videos/``) are decoded with PyAV (``pip install av``)
     into uint8 (T, H, W, 3) arrays, e.g. ``observation.images.wrist`` -> ``wrist_rgb``.
@@ -594,6 +610,7 @@ def read_lerobot(
     ours = _read_ours(root, where)
     plan = _import_plan(features, ours, rename, drop, where)  # feature -> (key, dtype, shape)
     notes = [] if notes is None else notes
+    fk, fk_feature = _kinematics_plan(plan, kinematics, ee_site, gripper_joint, where)
     text, skipped = _non_numeric(features, plan, ours, rename, drop, where)
     notes.extend(skipped)
     video = [f for f in plan if features[f]["dtype"] == "video"]  # mp4 files, not parquet
@@ -618,6 +635,18 @@ def read_lerobot(
         )
     bounds = list(zip(starts, [*starts[1:], n]))
     _check_episode_table(pq, root, ids, bounds, where)
+    if fk is not None:
+        unit = fk.unit_note(frames[fk_feature])
+        if unit is not None:
+            notes.append(f"{fk_feature}: {unit}")
+        frames[fk_feature] = fk.agent_pos(frames[fk_feature])
+        notes.append(
+            f"{fk_feature} (joint positions {fk.joints}"
+            + ("" if fk.gripper_joint else " + gripper")
+            + f") -> agent_pos: the pose of {ee_site!r} in {fk.name} by forward kinematics"
+        )
+    else:
+        _check_pose(plan, frames, ids, starts, where)
     instructions = None
     if ours is None or ours.get("instructions", True):
         instructions = _instructions(pa, pq, root, frames["task_index"], ids, bounds, where)
@@ -654,12 +683,76 @@ def read_lerobot(
             "robot_type": info.get("robot_type"),
             "lerobot_episode_index": [int(i) for i in ids],
         }
+        if fk is not None:
+            attrs["kinematics"] = {
+                "model": str(fk.path),
+                "ee_site": ee_site,
+                "gripper_joint": gripper_joint,
+                "joints": fk.joints,
+            }
     meta: dict[str, Any] = {"attrs": attrs}
     if instructions is not None:
         meta["instructions"] = instructions
     if ours is not None and ours.get("keyframes") is not None:
         meta["keyframes"] = ours["keyframes"]
     return episodes, meta
+
+
+def _agent_pos_feature(plan) -> str | None:
+    return next((f for f, (key, _, _) in plan.items() if key == "agent_pos"), None)
+
+
+def _kinematics_plan(plan, kinematics, ee_site, gripper_joint, where):
+    """The :class:`Kinematics` and the feature it turns into ``agent_pos`` (None, None without
+    ``kinematics``); the plan's entry for that feature becomes float32 (13,)."""
+    if kinematics is None:
+        if ee_site is not None or gripper_joint is not None:
+            raise ValueError("--ee-site / --gripper-joint need --kinematics MODEL")
+        return None, None
+    if ee_site is None:
+        raise ValueError(
+            "--kinematics needs --ee-site NAME: the model's end-effector site (or body)"
+        )
+    from .kinematics import Kinematics
+
+    feature = _agent_pos_feature(plan)
+    if feature is None:
+        raise ValueError(
+            f"{where}: --kinematics turns the joint positions imported as agent_pos "
+            "(observation.state by default) into the gripper pose, but no feature is imported "
+            "as agent_pos (use --rename FEATURE=agent_pos)"
+        )
+    fk = Kinematics(kinematics, ee_site, gripper_joint)
+    key, _, shape = plan[feature]
+    fk.check_width(int(np.prod(shape)) if shape else 1, feature, where)
+    plan[feature] = (key, "float64", (fk.width,))
+    return fk, feature
+
+
+ROTATION_TOL = 1e-3  # |R R^T - I| (max entry) a 13-value state's rotation block may have
+
+
+def _check_pose(plan, frames, ids, starts, where) -> None:
+    """A 13-value ``agent_pos`` must be a pose: refuse the first frame whose rotation block is
+    not a rotation, naming episode and frame (NaN is left to the store writer, which names it)."""
+    feature = _agent_pos_feature(plan)
+    if feature is None or tuple(plan[feature][2]) != (13,):
+        return
+    r = np.asarray(frames[feature][:, 3:12], dtype=np.float64).reshape(-1, 3, 3)
+    err = np.abs(r @ r.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(r)
+    bad = np.flatnonzero((err > ROTATION_TOL) | (det < 0))
+    if not len(bad):
+        return
+    i = int(bad[0])
+    k = int(np.searchsorted(starts, i, side="right")) - 1
+    raise ValueError(
+        f"{where}: {feature} has 13 values per frame but is not a gripper pose (position + "
+        "rotation matrix row-major + opening): its rotation block (values 3..11 as a 3x3) is not "
+        f"a rotation at episode {ids[k]}, frame {i - starts[k]} (max |R R^T - I| = "
+        f"{err[i]:.3g}, det {det[i]:.3g}; {len(bad)} of {len(r)} frames). If it holds joint "
+        "positions, import it with the robot's model: --kinematics MODEL.xml|URDF --ee-site NAME"
+    )
 
 
 def _read_json(path: Path, where: str) -> Any:
