@@ -41,6 +41,9 @@ class ImportLeRobot:
     """Import a LeRobot v3 dataset directory into a zarr store.
 
     Example: equimanip import lerobot data/pick_lerobot --out demos.zarr --gravity 0,0,-1
+
+    A dataset whose observation.state holds joint positions (most LeRobot datasets):
+    equimanip import lerobot DIR --out demos.zarr --kinematics so100.xml --ee-site gripper
     """
 
     # the dataset directory (meta/info.json, data/, meta/episodes/, meta/tasks.parquet)
@@ -55,11 +58,25 @@ class ImportLeRobot:
     # default: the size in the mp4 files
     video_size: str | None = None
     overwrite: bool = False  # replace the zarr store at out
+    kinematics: Path | None = None
+    """the robot's model (MuJoCo MJCF .xml or URDF) when observation.state holds joint positions:
+    its first columns are the model's hinge / slide joints in model order (then the gripper,
+    unless --gripper-joint names a model joint), turned into the gripper pose agent_pos by
+    forward kinematics (docs/datasets.md)"""
+    ee_site: str | None = None
+    """the model's end-effector site (or body / URDF link) whose world pose is agent_pos"""
+    gripper_joint: str | None = None
+    """the model joint whose position, normalised by its range, is the finger opening; default:
+    the state's last column (one past the model's joints), normalised over the dataset"""
 
     def __post_init__(self) -> None:
         parse_gravity(self.gravity)
         parse_renames(self.rename)
         _parse_size(self.video_size)
+        if self.kinematics is None and (self.ee_site or self.gripper_joint):
+            raise ValueError("--ee-site / --gripper-joint need --kinematics MODEL")
+        if self.kinematics is not None and not self.ee_site:
+            raise ValueError("--kinematics needs --ee-site NAME (the end-effector site or body)")
 
 
 def _parse_size(text: str | None) -> tuple[int, int] | None:
@@ -163,6 +180,9 @@ def run_import(args: ImportLeRobot | ImportRobomimic | ImportZarr) -> int:
             gravity=parse_gravity(args.gravity),
             notes=notes,
             video_size=_parse_size(args.video_size),
+            kinematics=args.kinematics,
+            ee_site=args.ee_site,
+            gripper_joint=args.gripper_joint,
         )
         for note in notes:
             print(f"import: note: {note}", file=sys.stderr)

@@ -291,7 +291,7 @@ def _check_eval_args(args: Args) -> None:
     anything is written (the first in-run evaluation failed on it, the run folder left)."""
     if args.eval_every == 0 and args.eval_task is None and args.eval_settings == ("canonical",):
         return
-    from equimanip.envs import SETTINGS, TASKS, parse_setting
+    from equimanip.envs import SETTINGS, TASKS, invalid_settings
 
     if args.eval_task is not None and args.eval_task not in TASKS:
         raise ValueError(
@@ -299,12 +299,7 @@ def _check_eval_args(args: Args) -> None:
         )
     if not args.eval_settings:
         raise ValueError("eval_settings is empty")
-    bad = []
-    for setting in args.eval_settings:
-        try:
-            parse_setting(setting)
-        except ValueError:
-            bad.append(setting)
+    bad = invalid_settings(args.eval_settings)
     if bad:
         raise ValueError(f"eval_settings: {bad} are not in {SETTINGS} (or 'tilt:DEG')")
 

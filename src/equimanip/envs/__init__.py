@@ -16,6 +16,7 @@ from .base import (
     EquiManipEnv,
     Setting,
     check_setting,
+    invalid_settings,
     parse_setting,
     sample_transform,
 )
@@ -34,6 +35,7 @@ __all__ = [
     "Waypoint",
     "WaypointExpert",
     "check_setting",
+    "invalid_settings",
     "make",
     "parse_setting",
     "sample_transform",

@@ -51,6 +51,7 @@ __all__ = [
     "Setting",
     "check_setting",
     "check_transform",
+    "invalid_settings",
     "parse_setting",
     "sample_transform",
 ]
@@ -157,6 +158,17 @@ def parse_setting(name: str) -> Setting:
     if not 0.0 <= deg <= 180.0:  # NaN fails too
         raise ValueError(f"setting {name!r}: the tilt must be degrees in [0, 180], got {arg!r}")
     return Setting(kind, tilt_deg=deg)
+
+
+def invalid_settings(names) -> list[str]:
+    """The names among ``names`` that are not settings (see `parse_setting`), in order."""
+    bad = []
+    for name in names:
+        try:
+            parse_setting(name)
+        except ValueError:
+            bad.append(name)
+    return bad
 
 
 def check_setting(name: str) -> str:

@@ -332,16 +332,11 @@ def evaluate(
         raise ValueError("evaluate: task is required (the run does not name one)")
     _check_task(task, own_info, allow_other_task)
     if make_env is None:
-        from equimanip.envs import SETTINGS, TASKS, parse_setting
+        from equimanip.envs import SETTINGS, TASKS, invalid_settings
 
         if task not in TASKS:
             raise ValueError(f"evaluate: task={task!r} is not one of {sorted(TASKS)}")
-        bad = []
-        for s in settings:
-            try:
-                parse_setting(s)
-            except ValueError:
-                bad.append(s)
+        bad = invalid_settings(settings)
         if bad:
             raise ValueError(f"evaluate: settings {bad} are not in {SETTINGS} (or 'tilt:DEG')")
     policy, _ = load_for_eval(policy_or_run)
