@@ -15,7 +15,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "src" / "equimanip"
 # lowest first (DESIGN.md, "Layers"); the top-level modules (cli.py, __main__.py) are "cli"
-ORDER = ("geometry", "reps", "nn", "testing", "envs", "data", "policies", "train", "eval",
+ORDER = ("io", "geometry", "reps", "nn", "testing", "envs", "data", "policies", "train", "eval",
          "bench", "serve", "view", "commands", "cli")  # fmt: skip
 # (file, the higher layer it imports): to be moved to commands/ (issue: every command on one floor)
 KNOWN_UPWARD = {("eval/cli.py", "serve")}

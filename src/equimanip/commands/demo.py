@@ -284,7 +284,7 @@ def stamp_matches(stamp: Path, request: dict[str, Any]) -> bool:
 
 
 def write_stamp(stamp: Path, request: dict[str, Any]) -> None:
-    from equimanip.data._atomic import write_text_atomic
+    from equimanip.io import write_text_atomic
 
     stamp.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(stamp, json.dumps(request, sort_keys=True))
@@ -635,7 +635,7 @@ def _report(
 def main(args: Args) -> int:
     """Run the pipeline; returns 0. A step that fails raises (DemoError, EvaluationError,
     ValueError) naming the step; the steps done before it are kept and skipped by a rerun."""
-    from equimanip.data._atomic import write_text_atomic
+    from equimanip.io import write_text_atomic
 
     t0 = time.perf_counter()
     paths = _Paths(args.out)

@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import recover_dir
+from equimanip.io import recover_dir
+
 from .store import ReplayStore, write_store
 
 __all__ = [

@@ -342,8 +342,9 @@ def main(args: Args) -> int:
 
 
 def _collect(args: Args) -> int:
+    from equimanip.io import recover_dir
+
     from ..envs import make
-    from ._atomic import recover_dir
     from .store import ReplayStore, append_episodes, write_store
 
     out = args.out

@@ -71,8 +71,9 @@ from typing import Any
 
 import numpy as np
 
+from equimanip.io import replace_dir, temp_sibling
+
 from . import _video
-from ._atomic import replace_dir, temp_sibling
 from ._convert import add_gravity, check_out
 from .store import ReplayStore
 

@@ -47,7 +47,8 @@ from typing import Any
 import numpy as np
 import zarr
 
-from ._atomic import recover_dir, replace_dir, temp_sibling, write_text_atomic
+from equimanip.io import recover_dir, replace_dir, temp_sibling, write_text_atomic
+
 from ._lock import StoreLock
 
 __all__ = ["ReplayStore", "StoreError", "append_episodes", "write_store"]

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from equimanip.data._atomic import temp_sibling
+from equimanip.io import temp_sibling
 
 __all__ = ["markdown_table", "plot_success", "report_paths", "write_report"]
 

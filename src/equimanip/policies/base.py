@@ -34,8 +34,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
-from equimanip.data._atomic import recover_dir, replace_dir, temp_sibling
 from equimanip.data.normalizer import Normalizer, default_layout
+from equimanip.io import recover_dir, replace_dir, temp_sibling
 
 from .controller import ChunkedController
 

@@ -115,7 +115,7 @@ def main(args: Args) -> int:
     """Load the run, serve until interrupted; returns 0."""
     import torch
 
-    from equimanip.data._atomic import write_text_atomic
+    from equimanip.io import write_text_atomic
 
     from .client import TOKEN_ENV
     from .server import PolicyServer, default_threads

@@ -1,4 +1,4 @@
-"""Small files of a run folder, written atomically (data/_atomic.py: temp file, fsync, rename)."""
+"""Small files of a run folder, written atomically (equimanip.io: temp file, fsync, rename)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 import os
 from typing import Any
 
-from equimanip.data._atomic import write_text_atomic
+from equimanip.io import write_text_atomic
 
 __all__ = ["write_json_atomic", "write_text_atomic"]
 

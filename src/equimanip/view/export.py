@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from equimanip.data._atomic import write_bytes_atomic, write_text_atomic
+from equimanip.io import write_bytes_atomic, write_text_atomic
 
 from .scene import EpisodeScene, check_step, demo_window, prediction_track, scene_bounds
 
