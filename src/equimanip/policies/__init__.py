@@ -15,6 +15,7 @@ from .base import (
     make_policy,
     policy_class,
     policy_names,
+    preset_names,
     register_policy,
     save_policy,
 )
@@ -34,6 +35,7 @@ __all__ = [
     "make_policy",
     "policy_class",
     "policy_names",
+    "preset_names",
     "register_policy",
     "save_policy",
 ]

@@ -51,6 +51,7 @@ __all__ = [
     "make_policy",
     "policy_class",
     "policy_names",
+    "preset_names",
     "register_policy",
     "save_policy",
 ]
@@ -386,6 +387,14 @@ def _entry(name: str) -> tuple[type[PolicyConfig], type[Policy]]:
     if name not in _REGISTRY:
         raise ValueError(f"unknown policy name={name!r}; registered: {sorted(_REGISTRY)}")
     return _REGISTRY[name]
+
+
+def preset_names(policy: str) -> tuple[str, ...]:
+    """The preset names of policy ``policy`` (sorted; "default" = the config's field defaults)."""
+    cls = config_class(policy)
+    names = {"default", *getattr(cls, "presets", {})}
+    names |= {n for n in ("tiny", "cpu", "paper") if hasattr(cls, n)}
+    return tuple(sorted(names))
 
 
 def config_class(name: str) -> type[PolicyConfig]:
