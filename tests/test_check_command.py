@@ -5,8 +5,7 @@ import json
 import torch
 
 from equimanip.cli import main
-from equimanip.commands.check import policy_rows
-from equimanip.testing.check import Args
+from equimanip.commands.check import Args, policy_rows
 
 
 def test_far_from_origin_rows_pass(capsys):

@@ -12,15 +12,35 @@ the float32 model on the same float64 observations with the scene 1e3 m away and
 
 from __future__ import annotations
 
+import json
+import sys
 import time
+from dataclasses import dataclass
 
 import torch
 
 from equimanip.testing import tolerance
-from equimanip.testing.check import Args
-from equimanip.testing.check import main as check_main
+from equimanip.testing.check import format_table, run_cases
 
 __all__ = ["Args", "main", "policy_rows"]
+
+
+@dataclass(kw_only=True)
+class Args:
+    """Measure the equivariance error of every registered layer."""
+
+    elements: int = 20
+    """random group elements per layer"""
+    seed: int = 0
+    json: bool = False
+    """print one JSON object per layer instead of the table"""
+    only: str | None = None
+    """run only layers whose name contains this string"""
+
+    def __post_init__(self) -> None:
+        if self.elements < 1:
+            raise ValueError(f"elements must be >= 1, got {self.elements}")
+
 
 FAR = dict(translation_range=1e3, scale_range=(0.01, 100.0))
 POSITION_TOL_M = 1e-4  # 0.1 mm in the original scene
@@ -76,4 +96,20 @@ def policy_rows(args: Args) -> list[dict]:
 
 
 def main(args: Args) -> int:
-    return check_main(args, extra_rows=policy_rows)
+    """Print the table of the layers and the policies; exit 1 if any row is out of tolerance,
+    2 if none matches `only`."""
+    rows = run_cases(args.elements, args.seed, args.only) + policy_rows(args)
+    if not rows:
+        print(f"no layer matches only={args.only!r}", file=sys.stderr)
+        return 2
+    if args.json:
+        keys = ("layer", "group", "err64", "err32", "max64", "max32", "ok")
+        print(json.dumps([{k: r[k] for k in keys} for r in rows], indent=1))
+    else:
+        print(format_table(rows))
+        n_ok = sum(r["ok"] for r in rows)
+        print(
+            f"\n{n_ok}/{len(rows)} rows within tolerance "
+            f"({args.elements} random group elements per layer; whole policies fewer)"
+        )
+    return 0 if all(r["ok"] for r in rows) else 1

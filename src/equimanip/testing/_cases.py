@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 from ..geometry import random_rotation_matrix, rotation_6d_to_matrix
+from ._registry import layer_case
 from ._types import SH, Custom, Invariant, Point, Rotation, Vector, VectorFeature
-from .check import layer_case
 
 f64 = torch.float64
 # far from the origin: float64 points, float32 features, 1e3 m (no float32 coordinate can hold

@@ -1,53 +1,28 @@
-"""`equimanip check`: build every registered layer at default sizes and measure its equivariance.
+"""What `equimanip check` measures: build every registered layer at default sizes and measure
+its equivariance.
 
-A case is registered with `@layer_case(name, group, tol, **options)` on a builder returning
-`(fn, inputs, in_types, out_types)` built in float64; the table reports the worst relative errors
-(Frobenius ratio and max-abs ratio, both held to the tolerance) over `--elements` random group
-elements in float64 and float32. `options` go to `equivariance_error` (e.g. `translation_range=1e3,
-point_dtype=torch.float64` for a scene 1 km from the origin). Higher layers add rows of their own
-(whole policies) through `main(args, extra_rows=...)`: this module imports nothing above testing.
+Cases are registered in `_registry` (`@layer_case(name, group, tol, **options)`, see there) by
+`_cases`; `run_cases` reports the worst relative errors (Frobenius ratio and max-abs ratio, both
+held to the tolerance) over `elements` random group elements in float64 and float32, and
+`format_table` is the table the command prints. The command itself (its arguments, the rows of
+whole policies) is `equimanip.commands.check`: this module imports nothing above testing.
 """
 
 from __future__ import annotations
 
-import json
-import sys
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import torch
 
 from ._equivariance import equivariance_error
 from ._tolerances import tolerance
 
-Builder = Callable[[torch.Generator], tuple]
-
-
-@dataclass(frozen=True)
-class LayerCase:
-    name: str
-    group: str
-    tol: str
-    build: Builder
-    options: dict = field(default_factory=dict)
-
-
-CASES: list[LayerCase] = []
-
-
-def layer_case(
-    name: str, group: str, tol: str = "exact", **options
-) -> Callable[[Builder], Builder]:
-    def deco(build: Builder) -> Builder:
-        CASES.append(LayerCase(name, group, tol, build, dict(options)))
-        return build
-
-    return deco
+__all__ = ["format_table", "run_cases"]
 
 
 def run_cases(elements: int = 20, seed: int = 0, only: str | None = None) -> list[dict]:
     from . import _cases  # noqa: F401  (registers the cases)
+    from ._registry import CASES
 
     rows = []
     for case in CASES:
@@ -85,23 +60,6 @@ def run_cases(elements: int = 20, seed: int = 0, only: str | None = None) -> lis
     return rows
 
 
-@dataclass(kw_only=True)
-class Args:
-    """Measure the equivariance error of every registered layer."""
-
-    elements: int = 20
-    """random group elements per layer"""
-    seed: int = 0
-    json: bool = False
-    """print one JSON object per layer instead of the table"""
-    only: str | None = None
-    """run only layers whose name contains this string"""
-
-    def __post_init__(self) -> None:
-        if self.elements < 1:
-            raise ValueError(f"elements must be >= 1, got {self.elements}")
-
-
 def format_table(rows: list[dict]) -> str:
     """The table `equimanip check` prints: per row, the Frobenius / max-abs ratios per dtype."""
     w = max(len(r["layer"]) for r in rows)
@@ -116,26 +74,3 @@ def format_table(rows: list[dict]) -> str:
         note = f"  {r['note']}" if r.get("note") else ""
         lines.append(f"{r['layer']:<{w}}  {r['group']:<5}  {e64:>23}  {e32:>23}  {status}{note}")
     return "\n".join(lines)
-
-
-def main(args: Args, extra_rows: Callable[[Args], list[dict]] | None = None) -> int:
-    """Print the table; exit 1 if any row is out of tolerance, 2 if none matches `only`.
-
-    extra_rows(args) -> rows with the keys of `run_cases`' rows (a higher layer's cases)."""
-    rows = run_cases(args.elements, args.seed, args.only)
-    if extra_rows is not None:
-        rows += extra_rows(args)
-    if not rows:
-        print(f"no layer matches only={args.only!r}", file=sys.stderr)
-        return 2
-    if args.json:
-        keys = ("layer", "group", "err64", "err32", "max64", "max32", "ok")
-        print(json.dumps([{k: r[k] for k in keys} for r in rows], indent=1))
-    else:
-        print(format_table(rows))
-        n_ok = sum(r["ok"] for r in rows)
-        print(
-            f"\n{n_ok}/{len(rows)} rows within tolerance "
-            f"({args.elements} random group elements per layer; whole policies fewer)"
-        )
-    return 0 if all(r["ok"] for r in rows) else 1
