@@ -20,7 +20,7 @@ HARD_TASK ?= open_drawer
 # the CPU training recipe every repro run uses (README "Measured"); the learning rate per
 # policy (EquiBot's vector-neuron U-Net trains best at 1e-3, dp3's at 3e-4). EquiBot trains
 # through torch.compile: its first step compiles (5.5-8.5 min of the 30 with an empty inductor
-# cache, ~40 s with a warm one), the steps after it run 1.1-1.6x faster (docs/equibot.md)
+# cache, ~40 s with a warm one), the steps after it run 1.1-1.6x faster (docs/experiments/equibot.md)
 RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
 DP3_FLAGS := --lr 3e-4
 EQUIBOT_FLAGS := --lr 1e-3 --compile
@@ -98,7 +98,7 @@ repro-equibot: $(RUNS)/pick_place_10.zarr $(RUNS)/$(HARD_TASK)_10.zarr
 # E3Flow (wrist camera + points, rectified flow, Euler 10) and SDP (same network, no images;
 # trained as DDPM, sampled by DDPM in 10 strided steps: what the README's SDP rows ran) side by side, one core each, on stores with the wrist
 # camera; batch 16 (twice the steps of batch 32 in the same minutes: 1,987 steps scored 85% where
-# 997 at batch 32 scored 15%, docs/e3flow.md); evaluated in canonical / se3 / sim3
+# 997 at batch 32 scored 15%, docs/experiments/e3flow.md); evaluated in canonical / se3 / sim3
 MINUTES_E3FLOW ?= 30
 E3FLOW_EPISODES ?= 100
 E3FLOW_TASK ?= pick_place
