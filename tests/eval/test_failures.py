@@ -146,7 +146,7 @@ def test_eval_command_prints_partial_table_and_exits_2(tmp_path, monkeypatch, ca
     """Through `equimanip eval`: the partial table on stdout, one error line naming the episode
     on stderr, exit code 2 (the run is faked: a scripted policy on FailingLineEnv)."""
     from equimanip.cli import main
-    from equimanip.eval import cli as eval_cli
+    from equimanip.commands import eval as eval_cli
 
     def fake_evaluate(run, task, **kw):
         kw.update(make_env=functools.partial(FailingLineEnv, fail_at=("se3", 10_001), how="raise"))

@@ -5,9 +5,9 @@ import json
 import pytest
 
 from equimanip.cli import main as cli_main
+from equimanip.commands import eval as eval_cli
 from equimanip.commands import train as train_cli
 from equimanip.data import make_synthetic_store
-from equimanip.eval import cli as eval_cli
 
 
 def test_train_then_eval_run_dir(tmp_path, capsys):

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import tyro
 
+from equimanip.commands import serve as serve_cli
 from equimanip.serve import TOKEN_ENV, PolicyClient, PolicyServer, Unauthorized, serve_in_thread
-from equimanip.serve import cli as serve_cli
 
 _GUARD_S = 120  # far above the ~10 s a start on 2 loaded cores takes
 
@@ -29,7 +29,7 @@ def test_serve_process_serves_checks_its_token_and_stops_cleanly(tiny_run):
     """SIGTERM (a service manager's stop; Ctrl-C's SIGINT takes the same path) ends it with
     exit 0 after closing its connections."""
     env = {**os.environ, TOKEN_ENV: "s3cret", "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "equimanip.serve.cli", "--run", str(tiny_run), "--port", "0"]
+    cmd = [sys.executable, "-m", "equimanip.commands.serve", "--run", str(tiny_run), "--port", "0"]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
     try:
         lines = _lines(proc.stderr)
@@ -103,7 +103,7 @@ def test_ready_file_stdout_line_and_one_line_per_refused_handshake(tiny_run, tmp
     ready.write_text("stale")  # an old server's file: removed before the new one loads
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env.pop(TOKEN_ENV, None)
-    cmd = [sys.executable, "-m", "equimanip.serve.cli", "--run", str(tiny_run), "--port", "0",
+    cmd = [sys.executable, "-m", "equimanip.commands.serve", "--run", str(tiny_run), "--port", "0",
            "--ready-file", str(ready)]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env)  # fmt: skip

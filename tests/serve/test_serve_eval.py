@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from _serve_fakes import RecordingEnv, RecordingLineEnv, make_tiny_cloud_run
 
-from equimanip.eval import cli as eval_cli
+from equimanip.commands import eval as eval_cli
 from equimanip.eval import evaluate
 from equimanip.serve import PolicyServer, RemotePolicy, serve_in_thread
 

@@ -207,7 +207,7 @@ def _server(
         with serve_in_thread(server) as url:
             yield url
         return
-    cmd = [sys.executable, "-m", "equimanip.serve.cli", "--run", str(run), "--port", "0",
+    cmd = [sys.executable, "-m", "equimanip", "serve", "--run", str(run), "--port", "0",
            "--threads", str(threads), "--max-batch", str(max_batch),
            "--batch-window-ms", str(window_ms)]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

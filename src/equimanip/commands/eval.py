@@ -22,9 +22,13 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from ._errors import EvaluationError
-from ._evaluate import EVAL_SEED_OFFSET, evaluate, read_run_info
-from ._report import markdown_table
+from equimanip.eval import (
+    EVAL_SEED_OFFSET,
+    EvaluationError,
+    evaluate,
+    markdown_table,
+    read_run_info,
+)
 
 __all__ = ["Args", "main"]
 

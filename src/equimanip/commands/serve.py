@@ -116,9 +116,8 @@ def main(args: Args) -> int:
     import torch
 
     from equimanip.io import write_text_atomic
-
-    from .client import TOKEN_ENV
-    from .server import PolicyServer, default_threads
+    from equimanip.serve import TOKEN_ENV
+    from equimanip.serve.server import PolicyServer, default_threads
 
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
