@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "equimanip.commands.check",
         "equivariance table of every layer and equivariant policy",
     ),
-    "collect": ("equimanip.data.collect", "run a scripted expert, write demos to a zarr store"),
+    "collect": ("equimanip.commands.collect", "run a scripted expert, write demos to a zarr store"),
     "render": ("equimanip.envs.render", "GIF of an expert rollout"),
     "train": ("equimanip.commands.train", "train a registered policy on a zarr store"),
     "import": (
@@ -36,9 +36,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "a LeRobot v3 / robomimic / zarr dataset -> a zarr store",
     ),
     "export": ("equimanip.commands.dataset_export", "a zarr store -> a LeRobot v3.0 dataset"),
-    "eval": ("equimanip.eval.cli", "evaluate a run under canonical / se3 / sim3 / tilt"),
-    "plot": ("equimanip.eval.curve", "success against the tilt angle from eval results (PNG)"),
-    "serve": ("equimanip.serve.cli", "serve a run to robots over websockets (msgpack + numpy)"),
+    "eval": ("equimanip.commands.eval", "evaluate a run under canonical / se3 / sim3 / tilt"),
+    "plot": ("equimanip.commands.plot", "success against the tilt angle from eval results (PNG)"),
+    "serve": (
+        "equimanip.commands.serve",
+        "serve a run to robots over websockets (msgpack + numpy)",
+    ),
     "view": ("equimanip.commands.view", "3-D viewer of a store's episodes (browser, PNG, HTML)"),
     "demo": (
         "equimanip.commands.demo",

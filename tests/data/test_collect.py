@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import zarr
 
+from equimanip.commands.collect import Args, main
 from equimanip.data import collect as collect_mod
-from equimanip.data.collect import Args, main
 from equimanip.data.store import ReplayStore
 
 TASK = "pick_place"

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from equimanip.commands.collect import Args, main
 from equimanip.data import collect as collect_mod
-from equimanip.data.collect import Args, collect_episode, main
+from equimanip.data.collect import collect_episode
 from equimanip.data.store import ReplayStore
 
 FAST = "press_button"  # ~26 steps, every seed succeeds
@@ -65,7 +66,7 @@ def test_killed_collect_keeps_completed_episodes_and_resumes(tmp_path: Path) -> 
     then continues with the next seed to 7, as if never interrupted."""
     out = tmp_path / "k.zarr"
     code = (
-        "import sys; from equimanip.data.collect import Args, main; "
+        "import sys; from equimanip.commands.collect import Args, main; "
         f"sys.exit(main(Args(task={FAST!r}, episodes=7, out={str(out)!r}, n_points=32, "
         "wrist_rgb=False, progress=False)))"
     )

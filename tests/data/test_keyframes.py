@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+from equimanip.commands.collect import Args, main
 from equimanip.data import ReplayStore
-from equimanip.data.collect import Args, collect_episode, main
+from equimanip.data.collect import collect_episode
 from equimanip.data.keyframes import (
     KeyframeRule,
     detect_keyframes,

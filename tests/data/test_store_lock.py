@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from equimanip.data import collect as collect_mod
+from equimanip.commands import collect as collect_cmd
 from equimanip.data import store as store_mod
 from equimanip.data.store import ReplayStore, write_store
 
@@ -86,11 +86,11 @@ def test_collect_into_a_store_being_written_is_refused_naming_the_holder(tmp_pat
     holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
     try:
         assert holder.stdout.readline().strip() == b"held"
-        args = collect_mod.Args(
+        args = collect_cmd.Args(
             task="pick_place", episodes=1, out=path, append=True, progress=False, n_points=64
         )
         with pytest.raises(StoreLockedError, match=rf"being written by pid {holder.pid} on "):
-            collect_mod.main(args)
+            collect_cmd.main(args)
         with pytest.raises(StoreLockedError, match=r"s\.zarr"):
             StoreLock(path).acquire()
     finally:

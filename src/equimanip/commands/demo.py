@@ -374,7 +374,7 @@ def _store_keys(args: Args) -> dict[str, bool]:
 
 
 def _collect(args: Args, paths: _Paths) -> None:
-    from equimanip.data import collect
+    from equimanip.commands import collect
 
     # always through resume: a complete store is kept as it is, and one a killed demo left
     # half-collected is finished (a store that merely exists may hold fewer demonstrations)

@@ -1,4 +1,5 @@
-"""`equimanip collect`: scripted-expert demonstrations -> a diffusion_policy-layout zarr store.
+"""Scripted-expert demonstrations -> a diffusion_policy-layout zarr store (`equimanip collect`,
+whose arguments and environment checks are ``equimanip.commands.collect``).
 
 For each attempt (episode seed = ``seed``, ``seed + 1``, ...) the task is reset with that seed,
 the task's scripted expert is rolled out, and the episode is kept only if the task's success
@@ -37,17 +38,20 @@ import math
 import numbers
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-__all__ = ["Args", "collect_episode", "main"]
+__all__ = ["RECORDED_OBS_KEYS", "CollectConfig", "collect", "collect_episode"]
 
 
 @dataclass(kw_only=True)
-class Args:
-    """Collect expert demonstrations (successful episodes only) into a zarr store."""
+class CollectConfig:
+    """What a collect writes and how: the settings of ``collect`` (``equimanip collect``'s
+    arguments); the environment's own limits are the caller's to check."""
 
     task: str  # task name (see equimanip.envs.TASKS)
     setting: str = "canonical"  # canonical | se3 | sim3 | tilt | tilt:DEG
@@ -129,29 +133,6 @@ def _version() -> str:
         return "unknown"
 
 
-def _check_task_setting(task: str, setting: str) -> None:
-    from ..envs import TASKS, check_setting
-
-    if task not in TASKS:
-        raise ValueError(f"task must be one of {sorted(TASKS)}, got {task!r}")
-    check_setting(setting)
-
-
-def _check_env_limits(args: Args) -> None:
-    """The simulator's own limits, checked before anything is collected or written."""
-    from ..envs.base import MAX_START_NOISE
-    from ..envs.sensors import PointCloudConfig
-
-    most = PointCloudConfig().max_candidates  # FPS picks n_points among at most this many
-    if args.n_points > most:
-        raise ValueError(f"n_points must be in [1, {most}], got n_points={args.n_points}")
-    if args.start_noise > MAX_START_NOISE:
-        raise ValueError(
-            f"start_noise must be in [0, {MAX_START_NOISE}] (canonical m), "
-            f"got start_noise={args.start_noise!r}"
-        )
-
-
 # the observation keys an episode records (those the env returns), besides "action"
 RECORDED_OBS_KEYS = ("point_cloud", "point_rgb", "agent_pos", "gravity", "wrist_rgb", "state")
 
@@ -219,7 +200,7 @@ _DATA_SETTINGS = (
 )
 
 
-def _check_append_matches(old, args: Args, mode: str = "append") -> None:
+def _check_append_matches(old, args: CollectConfig, mode: str = "append") -> None:
     """Refuse (before collecting anything) to add episodes whose layout would differ from
     the store's: cloud size, table points, wrist images, or keys from an older collector."""
     attrs = old.attrs
@@ -250,7 +231,7 @@ def _check_append_matches(old, args: Args, mode: str = "append") -> None:
             )
 
 
-def _check_resume_matches(old, args: Args) -> None:
+def _check_resume_matches(old, args: CollectConfig) -> None:
     """A resumed collect continues the store's own collect: every data setting must match."""
     attrs = old.attrs
     for field in ("task", "setting"):
@@ -293,7 +274,7 @@ def _is_finite(arrays: dict) -> bool:
     return all(np.isfinite(v).all() for v in arrays.values() if v.dtype.kind == "f")
 
 
-def _attrs(args: Args, lists: dict[str, list]) -> dict:
+def _attrs(args: CollectConfig, lists: dict[str, list]) -> dict:
     tasks, settings = lists["tasks"], lists["settings"]
     return {
         "task": args.task if set(tasks) == {args.task} else "multi",
@@ -316,7 +297,9 @@ def _attrs(args: Args, lists: dict[str, list]) -> dict:
     }
 
 
-def _check_state_width(held: tuple[int, ...] | None, state: np.ndarray, args: Args) -> None:
+def _check_state_width(
+    held: tuple[int, ...] | None, state: np.ndarray, args: CollectConfig
+) -> None:
     """``held``: the per-step shape of the store's data/state (None: nothing written yet)."""
     if held is not None and tuple(held) != tuple(state.shape[1:]):
         raise ValueError(
@@ -326,8 +309,10 @@ def _check_state_width(held: tuple[int, ...] | None, state: np.ndarray, args: Ar
         )
 
 
-def main(args: Args) -> int:
-    """Run the collection; returns 0 when the episodes asked for were written, else 1.
+def collect(args: CollectConfig, make_env: Callable[[], Any]) -> int:
+    """Run the collection into ``args.out``; returns 0 when the episodes asked for were written,
+    else 1. ``make_env()`` -> the gymnasium env to roll the expert out in (made once the store
+    has been checked, closed at the end).
 
     Each successful episode is in the store as soon as it ends (see the module docstring).
     The store is locked for the whole run (:class:`~equimanip.data._lock.StoreLock`): a second
@@ -335,16 +320,13 @@ def main(args: Args) -> int:
     """
     from ._lock import StoreLock
 
-    _check_task_setting(args.task, args.setting)
-    _check_env_limits(args)
     with StoreLock(args.out):
-        return _collect(args)
+        return _collect(args, make_env)
 
 
-def _collect(args: Args) -> int:
+def _collect(args: CollectConfig, make_env: Callable[[], Any]) -> int:
     from equimanip.io import recover_dir
 
-    from ..envs import make
     from .store import ReplayStore, append_episodes, write_store
 
     out = args.out
@@ -377,18 +359,7 @@ def _collect(args: Args) -> int:
     elif old is not None:
         _check_append_matches(old, args)
     done_seeds = set(zip(lists["tasks"], lists["settings"], lists["seeds"]))
-    obs_mode = "full" if args.wrist_rgb else "pc"
-    env = make(
-        args.task,
-        setting=args.setting,
-        seed=args.seed,
-        obs_mode=obs_mode,
-        n_points=args.n_points,
-        table_points=args.table_points,
-        gripper_points=args.gripper_points,
-        point_rgb=args.point_rgb,
-        start_noise=args.start_noise,
-    )
+    env = make_env()
     bar = None
     if args.progress:
         from tqdm import tqdm
