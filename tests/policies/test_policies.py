@@ -24,7 +24,7 @@ from equimanip.policies import (
     policy_names,
     save_policy,
 )
-from equimanip.policies import base as base_mod
+from equimanip.policies import _checkpoint as checkpoint_mod
 
 NAMES = policy_names()
 CHUNK = [n for n in NAMES if policy_class(n).dataset_kind == "sequence"]
@@ -145,7 +145,7 @@ def test_interrupted_save_keeps_previous_checkpoint(store, tmp_path, monkeypatch
     def crash(*args, **kwargs):
         raise KeyboardInterrupt("simulated interruption while writing weights")
 
-    monkeypatch.setattr(base_mod, "save_file", crash)
+    monkeypatch.setattr(checkpoint_mod, "save_file", crash)
     with pytest.raises(KeyboardInterrupt):
         save_policy(policy, tmp_path / "ckpt")
     monkeypatch.undo()

@@ -4,38 +4,8 @@ Families live in sub-packages (``dp``, ``dp3``, ``equibot``, ...) and register t
 import; :func:`policy_names` imports the built-in ones.
 """
 
-from .base import (
-    Policy,
-    PolicyConfig,
-    config_class,
-    config_from_dict,
-    config_to_dict,
-    load_policy,
-    load_policy_weights,
-    make_policy,
-    policy_class,
-    policy_names,
-    preset_names,
-    register_policy,
-    save_policy,
-)
-from .controller import ChunkedController
+from . import base
+from .base import *  # noqa: F403  (the protocol, registry, config <-> JSON, checkpoints)
 from .keyframe_controller import KeyframeController
 
-__all__ = [
-    "ChunkedController",
-    "KeyframeController",
-    "Policy",
-    "PolicyConfig",
-    "config_class",
-    "config_from_dict",
-    "config_to_dict",
-    "load_policy",
-    "load_policy_weights",
-    "make_policy",
-    "policy_class",
-    "policy_names",
-    "preset_names",
-    "register_policy",
-    "save_policy",
-]
+__all__ = [*base.__all__, "KeyframeController"]
