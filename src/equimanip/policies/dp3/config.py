@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 from ..components import ObsEncoderConfig, SchedulerConfig, UNetConfig
 from ..components.chunk_diffusion import ChunkDiffusionConfig
+from ..components.presets import CHUNK_DIFFUSION_PRESETS, merge_presets
 
 __all__ = ["DP3Config"]
 
@@ -35,12 +37,17 @@ def _dp3_scheduler() -> SchedulerConfig:
 @dataclass(kw_only=True)
 class DP3Config(ChunkDiffusionConfig):
     """``dp3``: point cloud + proprio, DDIM 10 steps, predicts the clean sample. Diffusion
-    Policy's config with DP3's defaults, window 2 / 4 / 3 included (``tiny`` / ``cpu`` presets
-    and the horizon check are inherited).
+    Policy's config with DP3's defaults, window 2 / 4 / 3 included (the horizon check is
+    inherited).
 
-    Sub-configs: ``unet`` (DP3's widths 512/1024/2048; :meth:`cpu` uses 64/128/256),
-    ``encoder``, ``scheduler``.
+    Sub-configs: ``unet`` (DP3's widths 512/1024/2048; the "cpu" preset 64/128/256),
+    ``encoder``, ``scheduler``. Presets: "tiny" (tests), "cpu" (Diffusion Policy's).
     """
+
+    # the tests' state MLP is 16 wide (DP's state goes unencoded)
+    presets: ClassVar[dict[str, dict[str, Any]]] = merge_presets(
+        CHUNK_DIFFUSION_PRESETS, {"tiny": dict(encoder=dict(state_out_dim=16))}
+    )
 
     name: str = "dp3"
     # DP3's own window (its released config): 2 observed steps, a 4-step chunk, 3 executed,

@@ -1,10 +1,11 @@
-"""EquiBot configuration and its presets ("cpu", "paper")."""
+"""EquiBot configuration and its presets ("tiny", "cpu", "paper")."""
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
+from .._validate import check_bool, check_choice, check_int, check_ints
 from ..base import PolicyConfig
 from ..components import SchedulerConfig
 from .encoder import GROUPS, POOLINGS
@@ -16,8 +17,8 @@ __all__ = ["EquiBotConfig", "PRESETS", "equibot_preset"]
 @dataclass(kw_only=True)
 class EquiBotConfig(PolicyConfig):
     """SIM(3)-equivariant diffusion policy (EquiBot, CoRL 2024). The field defaults are the
-    "cpu" preset's sizes with every frame and point encoded; ``EquiBotConfig.cpu()`` /
-    ``.paper()`` give the presets (see PRESETS).
+    "cpu" preset's sizes with every frame and point encoded; ``EquiBotConfig.preset("cpu")``
+    / ``("paper")`` give the presets (see ``presets``).
 
     Attributes:
         obs_keys: "point_cloud" and "agent_pos", and "gravity" (the unit direction of gravity,
@@ -38,7 +39,7 @@ class EquiBotConfig(PolicyConfig):
         group: "sim3" (paper; scale from each cloud's spread) or "se3" (fixed scale: rigid
             motions only).
         encode_all_frames: encode every observed point cloud (else only the latest).
-        encoder_points: encode at most this many points per cloud, taken at evenly spaced
+        input_points: encode at most this many points per cloud, taken at evenly spaced
             indices (a choice independent of the coordinates, so still exactly equivariant);
             0 = all points. The encoder's per-edge layer is the training cost on a CPU.
         widths: U-Net vector channels per level (paper 256/512/1024).
@@ -52,6 +53,45 @@ class EquiBotConfig(PolicyConfig):
             further, at the price of resolution; the sampler clips to the unit cube).
     """
 
+    presets: ClassVar[dict[str, dict[str, Any]]] = {
+        # tests: horizon 8, encoder 8 x 1 layer, U-Net (8, 16), DDIM 8
+        "tiny": dict(
+            horizon=8,
+            n_action_steps=4,
+            encoder_hidden=8,
+            encoder_latent=4,
+            encoder_layers=1,
+            widths=(8, 16),
+            scalar_widths=(8, 8),
+            step_embed_dim=8,
+        ),
+        # small enough to train on 2 CPU cores: latest cloud only, at most 128 points (the
+        # encoder's per-edge layer costs 3.5x less than at 256 points); the encoder sees the
+        # gripper and gravity and adds 8 keypoints (not in the paper)
+        "cpu": dict(
+            encoder_hidden=32,
+            encoder_latent=16,
+            encoder_layers=2,
+            encoder_context=True,
+            encoder_keypoints=8,
+            widths=(32, 64, 128),
+            encode_all_frames=False,
+            input_points=128,
+            step_embed_dim=64,
+            scheduler=dict(kind="ddim", num_train_timesteps=100, num_inference_steps=8),
+        ),
+        # the paper: encoder 4 layers x 128, U-Net 256/512/1024, DDPM 100
+        "paper": dict(
+            encoder_hidden=128,
+            encoder_latent=64,
+            encoder_layers=4,
+            widths=(256, 512, 1024),
+            step_embed_dim=128,
+            scheduler=dict(kind="ddpm", num_train_timesteps=100, num_inference_steps=100),
+        ),
+    }
+    renamed_fields: ClassVar[dict[str, str]] = {"encoder_points": "input_points"}
+
     name: str = "equibot"
     obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity")
     encoder_hidden: int = 32
@@ -63,7 +103,7 @@ class EquiBotConfig(PolicyConfig):
     encoder_context: bool = False
     group: str = "sim3"
     encode_all_frames: bool = True
-    encoder_points: int = 0
+    input_points: int = 0
     widths: tuple[int, ...] = (32, 64, 128)
     scalar_widths: tuple[int, ...] = ()
     kernel_size: int = 5
@@ -79,6 +119,7 @@ class EquiBotConfig(PolicyConfig):
         super().__post_init__()
         self.widths = tuple(self.widths)
         self.scalar_widths = tuple(self.scalar_widths)
+        who = "EquiBotConfig"
         for f in (
             "encoder_hidden",
             "encoder_latent",
@@ -87,21 +128,15 @@ class EquiBotConfig(PolicyConfig):
             "kernel_size",
             "step_embed_dim",
         ):
-            v = getattr(self, f)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"EquiBotConfig.{f}={v!r} must be a positive int")
-        if self.group not in GROUPS:
-            raise ValueError(f"{self.group=} must be one of {GROUPS}")
-        if self.encoder_pooling not in POOLINGS:
-            raise ValueError(f"{self.encoder_pooling=} must be one of {POOLINGS}")
-        if not isinstance(self.encoder_context, bool):
-            raise ValueError(f"{self.encoder_context=} must be a bool")
-        k = self.encoder_keypoints
-        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
-            raise ValueError(f"EquiBotConfig.encoder_keypoints={k!r} must be an int >= 0")
-        if self.encoder_points and self.encoder_points < self.knn_k + 1:
+            check_int(who, f, getattr(self, f))
+        check_choice(who, "group", self.group, GROUPS)
+        check_choice(who, "encoder_pooling", self.encoder_pooling, POOLINGS)
+        check_bool(who, "encoder_context", self.encoder_context)
+        check_int(who, "encoder_keypoints", self.encoder_keypoints, 0, "(0 = none)")
+        check_int(who, "input_points", self.input_points, 0, "(0 = all)")
+        if self.input_points and self.input_points < self.knn_k + 1:
             raise ValueError(
-                f"{self.encoder_points=} must be 0 (all) or >= knn_k + 1 = {self.knn_k + 1}"
+                f"{who}.{self.input_points=} must be 0 (all) or >= knn_k + 1 = {self.knn_k + 1}"
             )
         if "point_cloud" not in self.obs_keys or "agent_pos" not in self.obs_keys:
             raise ValueError(f"{self.obs_keys=} must contain 'point_cloud' and 'agent_pos'")
@@ -113,12 +148,11 @@ class EquiBotConfig(PolicyConfig):
             )
         if self.action_dim != 10:
             raise ValueError(f"{self.action_dim=} must be 10 (position + 6-D rotation + finger)")
-        if not self.widths or min(self.widths) < 1:
-            raise ValueError(f"{self.widths=} must be a non-empty tuple of positive ints")
-        if self.scalar_widths and (
-            len(self.scalar_widths) != len(self.widths) or min(self.scalar_widths) < 1
-        ):
-            raise ValueError(f"{self.scalar_widths=} must be empty or match {self.widths=}")
+        check_ints(who, "widths", self.widths)
+        if self.scalar_widths:
+            check_ints(who, "scalar_widths", self.scalar_widths)
+            if len(self.scalar_widths) != len(self.widths):
+                raise ValueError(f"{self.scalar_widths=} must be empty or match {self.widths=}")
         if self.horizon % 2 ** (len(self.widths) - 1):
             raise ValueError(
                 f"{self.horizon=} must be divisible by 2**(len(widths)-1)="
@@ -133,74 +167,20 @@ class EquiBotConfig(PolicyConfig):
         if not self.position_margin >= 1.0:
             raise ValueError(f"{self.position_margin=} must be >= 1")
 
-    @classmethod
-    def tiny(cls, **kwargs) -> EquiBotConfig:
-        """Test sizes: horizon 8, encoder 8 x 1 layer, U-Net (8, 16), DDIM 8."""
-        base = dict(
-            horizon=8,
-            n_action_steps=4,
-            encoder_hidden=8,
-            encoder_latent=4,
-            encoder_layers=1,
-            widths=(8, 16),
-            scalar_widths=(8, 8),
-            step_embed_dim=8,
-        )
-        return cls(**{**base, **kwargs})
-
-    @classmethod
-    def cpu(cls, **kwargs) -> EquiBotConfig:
-        """The "cpu" preset (see PRESETS), with field overrides."""
-        return equibot_preset("cpu", **kwargs)
-
-    @classmethod
-    def paper(cls, **kwargs) -> EquiBotConfig:
-        """The "paper" preset (see PRESETS), with field overrides."""
-        return equibot_preset("paper", **kwargs)
-
     @property
     def unet_scalar_widths(self) -> tuple[int, ...]:
         return self.scalar_widths or default_scalar_widths(self.widths)
 
-
-PRESETS: dict[str, dict] = {
-    # small enough to train on 2 CPU cores: latest cloud only, at most 128 points (the encoder's
-    # per-edge layer costs 3.5x less than at 256 points); the encoder sees the gripper and
-    # gravity and adds 8 keypoints (not in the paper: what 10 demos need to locate the block,
-    # docs/equibot.md)
-    "cpu": dict(
-        encoder_hidden=32,
-        encoder_latent=16,
-        encoder_layers=2,
-        encoder_context=True,
-        encoder_keypoints=8,
-        widths=(32, 64, 128),
-        encode_all_frames=False,
-        encoder_points=128,
-        step_embed_dim=64,
-        scheduler=dict(kind="ddim", num_train_timesteps=100, num_inference_steps=8),
-    ),
-    # the paper: encoder 4 layers x 128, U-Net 256/512/1024, DDPM 100
-    "paper": dict(
-        encoder_hidden=128,
-        encoder_latent=64,
-        encoder_layers=4,
-        widths=(256, 512, 1024),
-        step_embed_dim=128,
-        scheduler=dict(kind="ddpm", num_train_timesteps=100, num_inference_steps=100),
-    ),
-}
+    @property
+    def encoder_points(self) -> int:
+        """Deprecated name of :attr:`input_points` (read-only)."""
+        return self.input_points
 
 
-def equibot_preset(preset: str = "cpu", **overrides) -> EquiBotConfig:
-    """``EquiBotConfig`` of a named preset ("cpu" or "paper"), with field overrides."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown EquiBot preset={preset!r}; presets: {sorted(PRESETS)}")
-    fields = {f.name for f in dataclasses.fields(EquiBotConfig)}
-    bad = sorted(set(overrides) - fields)
-    if bad:
-        raise ValueError(f"EquiBotConfig has no field(s) {bad}")
-    kw = {**PRESETS[preset], **overrides}
-    if isinstance(kw["scheduler"], dict):
-        kw["scheduler"] = SchedulerConfig(**kw["scheduler"])
-    return EquiBotConfig(**kw)
+# the old names (the equibot package exports them)
+PRESETS = EquiBotConfig.presets
+
+
+def equibot_preset(preset: str = "cpu", **overrides: Any) -> EquiBotConfig:
+    """``EquiBotConfig.preset(preset, **overrides)``."""
+    return EquiBotConfig.preset(preset, **overrides)
