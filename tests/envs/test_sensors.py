@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import torch
 
-from equimanip.envs import sensors
 from equimanip.envs.sensors import (
     DepthCameras,
     PointCloudConfig,
@@ -23,6 +22,7 @@ from equimanip.envs.sensors import (
     per_ray_depth,
 )
 from equimanip.geometry import Sim3
+from equimanip.geometry._numpy import _fps_numpy
 
 CAMS = ("top", "left", "right")
 BOX_POS, BOX_HALF, BOX_YAW = np.array([0.1, -0.05, 0.05]), np.array([0.05, 0.04, 0.05]), 0.3
@@ -207,10 +207,10 @@ def test_fps_exact_and_deterministic() -> None:
     rng = np.random.default_rng(0)
     p = rng.random((700, 3)) * np.array([1.0, 0.5, 0.05])
     idx = farthest_point_sampling_np(p, 128)
-    np.testing.assert_array_equal(idx, sensors._fps_numpy(p, 128, 0))
+    np.testing.assert_array_equal(idx, _fps_numpy(p, 128, 0))
     np.testing.assert_array_equal(idx, farthest_point_sampling_np(p, 128))
     np.testing.assert_array_equal(
-        farthest_point_sampling_np(p[:5], 12), np.resize(sensors._fps_numpy(p[:5], 5, 0), 12)
+        farthest_point_sampling_np(p[:5], 12), np.resize(_fps_numpy(p[:5], 5, 0), 12)
     )
     with pytest.raises(ValueError, match="k must be"):
         farthest_point_sampling_np(p, 0)
@@ -281,7 +281,7 @@ def test_wrist_rgb_without_gl_says_what_to_do(monkeypatch) -> None:
     def no_gl(*a, **k):
         raise mujoco.FatalError("gladLoadGL error")
 
-    monkeypatch.setattr(sensors.mujoco, "Renderer", no_gl)
+    monkeypatch.setattr(mujoco, "Renderer", no_gl)
     samples = int(m.vis.quality.offsamples)
     cam = WristCamera(m, "wrist")
     with pytest.raises(RuntimeError, match="MUJOCO_GL=egl"):

@@ -68,6 +68,13 @@ from typing import Any
 
 import numpy as np
 
+# numpy rotation helpers and FPS: equimanip.geometry (names kept importable from here)
+from equimanip.geometry import (
+    axis_angle_to_matrix_np,
+    farthest_point_sampling_np,
+    quat_xyzw_to_matrix,
+)
+
 __all__ = ["ACTION_SOURCES", "RobomimicOptions", "read_robomimic"]
 
 ACTION_SOURCES = ("auto", "actions_abs", "datagen_info", "actions")
@@ -139,27 +146,6 @@ def _h5py():
     except ImportError as e:  # pragma: no cover - a dependency
         raise ImportError("robomimic files need h5py: pip install h5py") from e
     return h5py
-
-
-# --------------------------------------------------------------------------- rotations (numpy)
-def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternion in robosuite's x, y, z, w order -> (..., 3, 3) rotation matrix."""
-    import torch
-
-    from equimanip.geometry import quaternion_to_matrix
-
-    q = np.asarray(q, dtype=np.float64)
-    wxyz = np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
-    return quaternion_to_matrix(torch.from_numpy(wxyz)).numpy()
-
-
-def axis_angle_to_matrix_np(v: np.ndarray) -> np.ndarray:
-    """(..., 3) rotation vector -> (..., 3, 3)."""
-    import torch
-
-    from equimanip.geometry import axis_angle_to_matrix
-
-    return axis_angle_to_matrix(torch.from_numpy(np.asarray(v, dtype=np.float64))).numpy()
 
 
 # --------------------------------------------------------------------------- reading
@@ -564,8 +550,6 @@ def backproject(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarra
 
 
 def _point_clouds(demo, name, cams, opts, where, t):
-    from equimanip.envs.sensors import farthest_point_sampling_np
-
     info = _camera_info(demo, where)
     obs = demo["obs"]
     box = _floats(opts.workspace, (6,), "workspace")

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..geometry import Sim3, axis_angle_to_matrix
+from ..geometry import Sim3, axis_angle_to_matrix, rotation_6d_to_matrix_np
 from ._mjcf import SUBSTEPS, Transform, to_xml
 from ._scene import (
     ABOVE_TABLE_Z,
@@ -75,14 +75,6 @@ SCALE_RANGE = (0.5, 2.0)  # sim3: log-uniform scale
 GRAVITY_OBS = ("world", "workspace")
 SETTLE_STEPS = 5  # control steps of settling at reset (gripper holds its start pose)
 MAX_START_NOISE = 0.1  # m: the offset (≤ 2σ a side) keeps the start over the table, 0.3 m up
-
-
-def rotation_6d_to_matrix_np(d6: np.ndarray) -> np.ndarray:
-    a, b = d6[:3], d6[3:6]
-    x = a / np.linalg.norm(a)
-    b = b - x * np.dot(x, b)
-    y = b / np.linalg.norm(b)
-    return np.stack([x, y, np.cross(x, y)], axis=1)
 
 
 def check_transform(g: Sim3) -> Transform:
