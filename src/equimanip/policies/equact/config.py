@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from ...reps import healpix_so3_grid_size
+from .._validate import check_bool, check_choice, check_int, check_number
 from ..base import PolicyConfig
 from ..components.language import LanguageConfig, resolve_language_encoder
 
@@ -16,16 +16,6 @@ __all__ = ["EquActConfig", "GRID_FRAMES", "PRESETS", "equact_preset"]
 GRID_FRAMES = ("gripper", "world")
 _OBS_KEYS = ("point_cloud", "agent_pos", "gravity", "point_rgb")
 _FFN = ("gate", "separable_s2")
-
-
-def _pos_int(name: str, v: Any, lo: int = 1) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ValueError(f"EquActConfig.{name}={v!r} must be an int >= {lo}")
-
-
-def _pos_float(name: str, v: Any) -> None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-        raise ValueError(f"EquActConfig.{name}={v!r} must be a finite number > 0")
 
 
 @dataclass(kw_only=True)
@@ -100,11 +90,72 @@ class EquActConfig(PolicyConfig):
             keyframe. Ten demonstrations per task show each scene with one instruction, which
             a network can memorise by its geometry; under swaps only the words tell the
             blocks apart. The dataset's vocabulary is closed under the swaps
-            (``make_dataset``). Needs "point_rgb"; beyond the paper. With colour queries and
-            token positions it scored 45.0% over six tasks (45.3 without; docs/equact.md), so
-            it is off by default.
+            (``make_dataset``). Needs "point_rgb"; beyond the paper.
         max_keyframes: keyframe budget per episode of the controller.
     """
+
+    presets: ClassVar[dict[str, dict[str, Any]]] = {
+        # tests: 24 points, the EPTU's first level only (each block costs ~10 ms of overhead at
+        # any size on this machine; tests/policies/test_equact.py covers the levels), a learned
+        # language table, 576 rotations
+        "tiny": dict(
+            obs_keys=("point_cloud", "agent_pos", "gravity"),
+            n_points=24,
+            virtual_points=1,
+            lmax=2,
+            mmax=1,
+            samples=(),
+            channels=(8,),
+            knn_k=4,
+            heads=2,
+            n_rbf=8,
+            r_max=0.2,
+            ffn_activation="gate",
+            trans_candidates=(8, 3, 3),
+            trans_half_widths=(0.15, 0.05),
+            trans_channels=8,
+            trans_k=4,
+            rot_lmax=2,
+            rot_mmax=1,
+            rot_channels=8,
+            rot_k=4,
+            rot_grid_level=1,
+            rot_label_deg=20.0,
+            rot_refine_steps=1,
+            rot_refine_top=2,
+            language=dict(encoder="learned", learned_dim=16, dim=16, layers=1, heads=2, out_dim=16),
+        ),
+        # 2 CPU cores: 256 points, three levels of 16-32-64 channels at lmax 2, gate activations,
+        # 4,608 rotations at lmax 3, the best 4 refined 3 times
+        "cpu": dict(
+            input_points=512,
+            n_points=256,
+            virtual_points=3,
+            lmax=2,
+            mmax=1,
+            samples=(64, 16),
+            channels=(16, 32, 64),
+            knn_k=8,
+            heads=2,
+            n_rbf=8,
+            r_max=0.15,
+            ffn_activation="gate",
+            trans_candidates=(48, 5, 5),
+            trans_half_widths=(0.16, 0.04),
+            trans_channels=16,
+            trans_k=8,
+            rot_lmax=3,
+            rot_mmax=2,
+            rot_channels=16,
+            rot_k=8,
+            rot_grid_level=2,
+            rot_label_deg=10.0,
+            rot_refine_steps=3,
+            rot_refine_top=4,
+            language=dict(dim=64, layers=1, heads=4, out_dim=64),
+        ),
+        "paper": dict(),
+    }
 
     name: str = "equact"
     n_obs_steps: int = 1
@@ -159,6 +210,7 @@ class EquActConfig(PolicyConfig):
                 f"EquActConfig: {self.n_obs_steps=}, {self.horizon=}, {self.n_action_steps=} "
                 "must all be 1 (one observation -> the next keyframe)"
             )
+        who = "EquActConfig"
         if self.action_dim != 10:
             raise ValueError(f"EquActConfig.{self.action_dim=} must be 10")
         if self.point_dim != 3:
@@ -174,18 +226,17 @@ class EquActConfig(PolicyConfig):
         for f in ("n_points", "virtual_points", "lmax", "knn_k", "heads", "n_rbf", "upsample_k",
                   "trans_channels", "trans_k", "rot_lmax", "rot_channels", "rot_k",
                   "rot_refine_top", "max_keyframes"):  # fmt: skip
-            _pos_int(f, getattr(self, f))
+            check_int(who, f, getattr(self, f))
         for f in ("mmax", "rot_mmax", "rot_refine_steps", "colour_queries"):
-            _pos_int(f, getattr(self, f), 0)
+            check_int(who, f, getattr(self, f), 0)
         for f in ("virtual_spacing", "r_max", "trans_r_max", "rot_r_max", "rot_label_deg"):
-            _pos_float(f, getattr(self, f))
-        _pos_int("input_points", self.input_points, 0)
+            check_number(who, f, getattr(self, f))
+        check_int(who, "input_points", self.input_points, 0, "(0 = all)")
         if self.input_points and self.input_points < self.n_points:
             raise ValueError(
                 f"EquActConfig: {self.input_points=} must be 0 (all) or >= {self.n_points=}"
             )
-        if not isinstance(self.colour_swaps, bool):
-            raise ValueError(f"EquActConfig.{self.colour_swaps=} must be a bool")
+        check_bool(who, "colour_swaps", self.colour_swaps)
         if self.colour_swaps and "point_rgb" not in self.obs_keys:
             raise ValueError(
                 f"EquActConfig: {self.colour_swaps=} needs 'point_rgb' in {self.obs_keys=}"
@@ -194,8 +245,7 @@ class EquActConfig(PolicyConfig):
             raise ValueError(
                 f"EquActConfig: {self.colour_queries=} needs 'point_rgb' in {self.obs_keys=}"
             )
-        if not isinstance(self.trans_offset, bool):
-            raise ValueError(f"EquActConfig.{self.trans_offset=} must be a bool")
+        check_bool(who, "trans_offset", self.trans_offset)
         if not (math.isfinite(self.crop_radius) and self.crop_radius >= 0):
             raise ValueError(f"EquActConfig.{self.crop_radius=} must be >= 0 (0: no crop)")
         if self.mmax > self.lmax or self.rot_mmax > self.rot_lmax:
@@ -209,7 +259,7 @@ class EquActConfig(PolicyConfig):
             )
         for f in ("samples", "channels"):
             for v in getattr(self, f):
-                _pos_int(f, v)
+                check_int(who, f, v)
         levels = (self.n_points + self.virtual_points, *self.samples)
         if any(a <= b for a, b in zip(levels, levels[1:])):
             raise ValueError(
@@ -226,17 +276,16 @@ class EquActConfig(PolicyConfig):
                     f"EquActConfig: every channel count ({self.channels}, {self.trans_channels=}"
                     f", {self.rot_channels=}) must divide by {self.heads=}"
                 )
-        if self.ffn_activation not in _FFN:
-            raise ValueError(f"EquActConfig.{self.ffn_activation=} must be one of {_FFN}")
+        check_choice(who, "ffn_activation", self.ffn_activation, _FFN)
         if len(self.trans_candidates) != 3 or len(self.trans_half_widths) != 2:
             raise ValueError(
                 f"EquActConfig: {self.trans_candidates=} needs 3 entries (cloud points, lattice "
                 f"n, lattice n) and {self.trans_half_widths=} 2"
             )
         for v in self.trans_candidates:
-            _pos_int("trans_candidates", v)
+            check_int(who, "trans_candidates", v)
         for v in self.trans_half_widths:
-            _pos_float("trans_half_widths", v)
+            check_number(who, "trans_half_widths", v)
         if self.trans_candidates[0] > levels[0]:
             raise ValueError(
                 f"EquActConfig: {self.trans_candidates[0]=} cloud candidates must be <= the "
@@ -255,8 +304,7 @@ class EquActConfig(PolicyConfig):
             raise ValueError(
                 f"EquActConfig: {self.rot_refine_top=} exceeds the grid's {self.rot_grid_size}"
             )
-        if self.grid_frame not in GRID_FRAMES:
-            raise ValueError(f"EquActConfig.{self.grid_frame=} must be one of {GRID_FRAMES}")
+        check_choice(who, "grid_frame", self.grid_frame, GRID_FRAMES)
         if isinstance(self.language, dict):
             self.language = LanguageConfig(**self.language)
         if not isinstance(self.language, LanguageConfig):
@@ -273,95 +321,11 @@ class EquActConfig(PolicyConfig):
     def rot_grid_size(self) -> int:
         return healpix_so3_grid_size(self.rot_grid_level)
 
-    @classmethod
-    def tiny(cls, **kwargs: Any) -> EquActConfig:
-        """Test sizes (see PRESETS)."""
-        return equact_preset("tiny", **kwargs)
 
-    @classmethod
-    def cpu(cls, **kwargs: Any) -> EquActConfig:
-        """The "cpu" preset (see PRESETS), with field overrides."""
-        return equact_preset("cpu", **kwargs)
-
-    @classmethod
-    def paper(cls, **kwargs: Any) -> EquActConfig:
-        """The "paper" preset (the field defaults), with field overrides."""
-        return equact_preset("paper", **kwargs)
-
-
-PRESETS: dict[str, dict[str, Any]] = {
-    # tests: 24 points, the EPTU's first level only (each block costs ~10 ms of overhead at
-    # any size on this machine; tests/policies/test_equact.py covers the levels), a learned
-    # language table, 576 rotations
-    "tiny": dict(
-        obs_keys=("point_cloud", "agent_pos", "gravity"),
-        n_points=24,
-        virtual_points=1,
-        lmax=2,
-        mmax=1,
-        samples=(),
-        channels=(8,),
-        knn_k=4,
-        heads=2,
-        n_rbf=8,
-        r_max=0.2,
-        ffn_activation="gate",
-        trans_candidates=(8, 3, 3),
-        trans_half_widths=(0.15, 0.05),
-        trans_channels=8,
-        trans_k=4,
-        rot_lmax=2,
-        rot_mmax=1,
-        rot_channels=8,
-        rot_k=4,
-        rot_grid_level=1,
-        rot_label_deg=20.0,
-        rot_refine_steps=1,
-        rot_refine_top=2,
-        language=dict(encoder="learned", learned_dim=16, dim=16, layers=1, heads=2, out_dim=16),
-    ),
-    # 2 CPU cores: 256 points, three levels of 16-32-64 channels at lmax 2, gate activations,
-    # 4,608 rotations at lmax 3, the best 4 refined 3 times
-    "cpu": dict(
-        input_points=512,
-        n_points=256,
-        virtual_points=3,
-        lmax=2,
-        mmax=1,
-        samples=(64, 16),
-        channels=(16, 32, 64),
-        knn_k=8,
-        heads=2,
-        n_rbf=8,
-        r_max=0.15,
-        ffn_activation="gate",
-        trans_candidates=(48, 5, 5),
-        trans_half_widths=(0.16, 0.04),
-        trans_channels=16,
-        trans_k=8,
-        rot_lmax=3,
-        rot_mmax=2,
-        rot_channels=16,
-        rot_k=8,
-        rot_grid_level=2,
-        rot_label_deg=10.0,
-        rot_refine_steps=3,
-        rot_refine_top=4,
-        language=dict(dim=64, layers=1, heads=4, out_dim=64),
-    ),
-    "paper": dict(),
-}
+# the old names (the equact package exports them)
+PRESETS = EquActConfig.presets
 
 
 def equact_preset(preset: str = "cpu", **overrides: Any) -> EquActConfig:
-    """``EquActConfig`` of a named preset ("tiny", "cpu" or "paper"), with field overrides."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown EquAct preset={preset!r}; presets: {sorted(PRESETS)}")
-    fields = {f.name for f in dataclasses.fields(EquActConfig)}
-    bad = sorted(set(overrides) - fields)
-    if bad:
-        raise ValueError(f"EquActConfig has no field(s) {bad}")
-    kw = {**PRESETS[preset], **overrides}
-    if isinstance(kw.get("language"), dict):
-        kw["language"] = LanguageConfig(**kw["language"])
-    return EquActConfig(**kw)
+    """``EquActConfig.preset(preset, **overrides)``."""
+    return EquActConfig.preset(preset, **overrides)
