@@ -65,8 +65,8 @@ repro: repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equa
 # symmetry of every task (10 random g per setting) and expert success over 100 seeds; then the
 # tilt setting's expert success and at-rest motion against the tilt angle (docs/benchmark.md)
 repro-envs: $(STAMP)
-	$(BIN)/python -m equimanip.envs.verify
-	$(BIN)/python -m equimanip.envs.verify tilt --seeds 100 --degrees 0,10,15,20,25,30,45
+	$(BIN)/python -m equimanip.commands.verify
+	$(BIN)/python -m equimanip.commands.verify tilt --seeds 100 --degrees 0,10,15,20,25,30,45
 
 # 256-point clouds cropped above the table (objects, fixtures, gripper), as in the EquiBot / DP3
 # papers; rebuilt when the tasks change (a store from older task definitions is stale)
