@@ -17,7 +17,7 @@ __all__ = [
 ]
 
 _REGISTRY: dict[str, tuple[type[PolicyConfig], type[Policy]]] = {}
-_BUILTINS = ("dp", "dp3", "equibot", "e3flow", "equact")
+_BUILTINS = ("dp", "dp3", "equibot", "e3flow", "equact", "dda3d")
 
 
 def register_policy(name: str) -> Callable[[type[PolicyConfig], type[Policy]], type[Policy]]:
