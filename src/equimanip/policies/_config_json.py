@@ -14,7 +14,7 @@ import warnings
 from collections.abc import Mapping
 from typing import Any
 
-__all__ = ["config_from_dict", "config_to_dict", "upgrade_names"]
+__all__ = ["config_from_dict", "config_to_dict", "setting_name", "upgrade_names"]
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:
@@ -41,6 +41,21 @@ def upgrade_names(cls: type, d: Mapping[str, Any], where: str = "a saved config"
         )
         out[new] = out.pop(old)
     return out
+
+
+def setting_name(cls: type, key: str) -> str:
+    """The dotted field name ``key`` of a setting (``--set encoder.knn_k=8``) with old field
+    names replaced by the new ones at every level (DeprecationWarning naming both); a level
+    that is not a nested config is left as it is (the caller reports unknown fields)."""
+    parts, tp = [], cls
+    for part in key.split("."):
+        if tp is not None:
+            part = next(iter(upgrade_names(tp, {part: None}, f"setting {key!r}")))
+        parts.append(part)
+        hints = typing.get_type_hints(tp) if dataclasses.is_dataclass(tp) else {}
+        tp = hints.get(part)
+        tp = tp if dataclasses.is_dataclass(tp) else None
+    return ".".join(parts)
 
 
 def config_from_dict(cls: type, d: Mapping[str, Any]) -> Any:

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from ._checkpoint import CONFIG_FILE, WEIGHTS_FILE, load_policy, load_policy_weights, save_policy
 from ._config import PolicyConfig
-from ._config_json import config_from_dict, config_to_dict
+from ._config_json import config_from_dict, config_to_dict, setting_name
 from ._policy import KNOWN_OBS_KEYS, Policy
 from ._registry import (
     config_class,
@@ -56,4 +56,5 @@ __all__ = [
     "preset_names",
     "register_policy",
     "save_policy",
+    "setting_name",
 ]
