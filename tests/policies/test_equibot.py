@@ -239,7 +239,7 @@ def test_vector_unet_so3():
     "options",
     [
         {},
-        {"encode_all_frames": False, "encoder_points": 12, "encoder_pooling": "max"},
+        {"encode_all_frames": False, "input_points": 12, "encoder_pooling": "max"},
         {"encoder_keypoints": 3},
         {"encoder_context": True, "encoder_keypoints": 2, "encoder_pooling": "max"},
         {"encoder_context": True, "obs_keys": ("point_cloud", "agent_pos")},
@@ -491,8 +491,8 @@ def test_config_presets_and_invariants():
     assert EquiBotConfig.paper() == paper and EquiBotConfig.cpu(horizon=32).horizon == 32
     with pytest.raises(ValueError, match="preset"):
         equibot_preset("gpu")
-    with pytest.raises(ValueError, match="encoder_points"):
-        EquiBotConfig(encoder_points=4)
+    with pytest.raises(ValueError, match="input_points"):
+        EquiBotConfig(input_points=4)
     with pytest.raises(ValueError, match="horizon"):
         EquiBotConfig(horizon=10, widths=(8, 16, 32))
     with pytest.raises(ValueError, match="obs_keys"):
