@@ -304,7 +304,7 @@ def test_training_reads_random_input_subsets_that_move_with_the_scene(group):
     cloud, colours with their points; the draw ignores the coordinates, so with the same seed
     g·obs reads g·(the same points). Evaluation reads the evenly spaced subset every time."""
     keys = ("point_cloud", "agent_pos", "gravity", "point_rgb")
-    pol = _fitted("sdp", obs_keys=keys, random_input_points=True, encoder_points=24)
+    pol = _fitted("sdp", obs_keys=keys, random_input_points=True, input_points=24)
     obs = _obs(pol, _batch())
     world, colours = obs["obs/point_cloud"][:, -1], obs["obs/point_rgb"][:, -1]  # (b, 32, .)
 
@@ -629,13 +629,13 @@ def test_configs_and_presets():
     with pytest.raises(ValueError, match="no field"):
         e3flow_preset("cpu", widths=(1,))
     paper, cpu = E3FlowConfig.paper(), E3FlowConfig.cpu()
-    assert (paper.horizon, paper.n_action_steps, paper.encoder_points) == (16, 8, 1024)
+    assert (paper.horizon, paper.n_action_steps, paper.input_points) == (16, 8, 1024)
     assert (paper.image.image_shape, paper.image.out_dim, paper.flow.num_inference_steps) == (
         (84, 84),
         128,
         10,
     )
-    assert (cpu.n_obs_steps, cpu.horizon, cpu.n_action_steps, cpu.encoder_points) == (2, 16, 8, 256)
+    assert (cpu.n_obs_steps, cpu.horizon, cpu.n_action_steps, cpu.input_points) == (2, 16, 8, 256)
     sched = sdp_preset("paper").scheduler
     assert (sched.kind, sched.num_inference_steps) == ("ddpm", 100)
     assert E3FlowConfig() == paper  # the defaults are the paper's (the trainer's "default")
