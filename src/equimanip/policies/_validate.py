@@ -11,7 +11,16 @@ import math
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["check_bool", "check_choice", "check_int", "check_ints", "check_number", "is_int"]
+__all__ = [
+    "check_bool",
+    "check_choice",
+    "check_instance",
+    "check_int",
+    "check_ints",
+    "check_number",
+    "check_unet",
+    "is_int",
+]
 
 
 def is_int(v: Any, lo: int = 1) -> bool:
@@ -54,3 +63,24 @@ def check_choice(owner: str, name: str, v: Any, choices: Iterable[Any]) -> None:
     choices = tuple(choices)
     if v not in choices:
         raise ValueError(f"{owner}.{name}={v!r} must be one of {choices}")
+
+
+def check_instance(owner: str, name: str, v: Any, cls: type) -> None:
+    if not isinstance(v, cls):
+        raise ValueError(f"{owner}.{name} must be a {cls.__name__}, got {v!r}")
+
+
+def check_unet(owner: str, config: Any, widths: str, embed_dim: str) -> None:
+    """A temporal U-Net's fields: ``horizon`` halves once per level of ``widths`` but the last,
+    ``kernel_size`` is odd, the time embedding ``embed_dim`` is even and >= 4."""
+    levels = len(getattr(config, widths))
+    if config.horizon % 2 ** (levels - 1):
+        raise ValueError(
+            f"{owner}: horizon={config.horizon} must be divisible by 2**(len({widths})-1) = "
+            f"{2 ** (levels - 1)}"
+        )
+    if config.kernel_size % 2 != 1:
+        raise ValueError(f"{owner}.kernel_size={config.kernel_size} must be odd")
+    dim = getattr(config, embed_dim)
+    if dim % 2 or dim < 4:
+        raise ValueError(f"{owner}.{embed_dim}={dim} must be even and >= 4")

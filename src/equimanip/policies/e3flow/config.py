@@ -10,7 +10,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from .._validate import check_bool, check_choice, check_int, check_ints, check_number
+from .._validate import (
+    check_bool,
+    check_choice,
+    check_instance,
+    check_int,
+    check_ints,
+    check_number,
+    check_unet,
+)
 from ..base import PolicyConfig
 from ..components import FlowConfig, ImageEncoderConfig, SchedulerConfig
 from ..components.presets import merge_presets
@@ -210,15 +218,7 @@ class SphericalPolicyConfig(PolicyConfig):
                 f"{who}: encoder_channels[1:] and cond_channels must divide by {self.heads=}; "
                 f"{bad} do not"
             )
-        if self.horizon % 2 ** (len(self.unet_widths) - 1):
-            raise ValueError(
-                f"{who}: {self.horizon=} must be divisible by 2**(len(unet_widths)-1) = "
-                f"{2 ** (len(self.unet_widths) - 1)}"
-            )
-        if self.kernel_size % 2 != 1:
-            raise ValueError(f"{who}.{self.kernel_size=} must be odd")
-        if self.time_embed_dim % 2 or self.time_embed_dim < 4:
-            raise ValueError(f"{who}.{self.time_embed_dim=} must be even and >= 4")
+        check_unet(who, self, "unet_widths", "time_embed_dim")
         check_number(who, "position_margin", self.position_margin, 1.0, strict=False)
         if self.action_dim != 10:
             raise ValueError(
@@ -286,12 +286,8 @@ class E3FlowConfig(SphericalPolicyConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not isinstance(self.image, ImageEncoderConfig):
-            raise ValueError(
-                f"E3FlowConfig.image must be an ImageEncoderConfig, got {self.image!r}"
-            )
-        if not isinstance(self.flow, FlowConfig):
-            raise ValueError(f"E3FlowConfig.flow must be a FlowConfig, got {self.flow!r}")
+        check_instance("E3FlowConfig", "image", self.image, ImageEncoderConfig)
+        check_instance("E3FlowConfig", "flow", self.flow, FlowConfig)
         check_int("E3FlowConfig", "fem_hidden", self.fem_hidden, 0)
 
     @classmethod
@@ -319,10 +315,7 @@ class SDPConfig(SphericalPolicyConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not isinstance(self.scheduler, SchedulerConfig):
-            raise ValueError(
-                f"SDPConfig.scheduler must be a SchedulerConfig, got {self.scheduler!r}"
-            )
+        check_instance("SDPConfig", "scheduler", self.scheduler, SchedulerConfig)
 
 
 # the old names (the e3flow package exports them)

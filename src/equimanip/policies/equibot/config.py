@@ -5,7 +5,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from .._validate import check_bool, check_choice, check_int, check_ints
+from .._validate import (
+    check_bool,
+    check_choice,
+    check_instance,
+    check_int,
+    check_ints,
+    check_number,
+    check_unet,
+)
 from ..base import PolicyConfig
 from ..components import SchedulerConfig
 from .encoder import GROUPS, POOLINGS
@@ -153,19 +161,9 @@ class EquiBotConfig(PolicyConfig):
             check_ints(who, "scalar_widths", self.scalar_widths)
             if len(self.scalar_widths) != len(self.widths):
                 raise ValueError(f"{self.scalar_widths=} must be empty or match {self.widths=}")
-        if self.horizon % 2 ** (len(self.widths) - 1):
-            raise ValueError(
-                f"{self.horizon=} must be divisible by 2**(len(widths)-1)="
-                f"{2 ** (len(self.widths) - 1)}"
-            )
-        if self.kernel_size % 2 != 1:
-            raise ValueError(f"{self.kernel_size=} must be odd")
-        if self.step_embed_dim % 2 or self.step_embed_dim < 4:
-            raise ValueError(f"{self.step_embed_dim=} must be even and >= 4")
-        if not isinstance(self.scheduler, SchedulerConfig):
-            raise ValueError(f"scheduler must be a SchedulerConfig, got {self.scheduler!r}")
-        if not self.position_margin >= 1.0:
-            raise ValueError(f"{self.position_margin=} must be >= 1")
+        check_unet(who, self, "widths", "step_embed_dim")
+        check_instance(who, "scheduler", self.scheduler, SchedulerConfig)
+        check_number(who, "position_margin", self.position_margin, 1.0, strict=False)
 
     @property
     def unet_scalar_widths(self) -> tuple[int, ...]:
