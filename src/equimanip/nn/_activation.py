@@ -136,28 +136,13 @@ class S2Activation(nn.Module):
         return torch.matmul(self.from_grid, self.act(values))  # (..., M, c)
 
 
-class SeparableS2Activation(nn.Module):
+class SeparableS2Activation(S2Activation):
     """EquiformerV2's FFN activation: ``y_0 = SiLU(x_0)``; ``y_{l>0}`` from ``S2Activation(x)``.
 
-    Features ``(..., M, c)``; same grid as ``S2Activation``.
+    Features ``(..., M, c)``; the constructor and the grid are ``S2Activation``'s.
     """
-
-    def __init__(
-        self,
-        lmax: int,
-        channels: int,
-        act: Callable[[Tensor], Tensor] | None = None,
-        resolution: tuple[int, int] | None = None,
-    ) -> None:
-        super().__init__()
-        self.s2 = S2Activation(lmax, channels, act=act, resolution=resolution)
-        self.lmax, self.channels = lmax, channels
-        self.rep_in = self.rep_out = SHLayout(lmax, channels)
-
-    def extra_repr(self) -> str:
-        return f"{self.rep_in}"
 
     def forward(self, x: Tensor) -> Tensor:
         check_sh_features(x, self.lmax, self.channels)
-        y = self.s2.act_on_grid(x)
+        y = self.act_on_grid(x)
         return torch.cat([nn.functional.silu(x[..., :1, :]), y[..., 1:, :]], dim=-2)
