@@ -11,6 +11,7 @@ last: ``(..., K, c)``. ``F^l = (2l+1) \\int f(R) D^l(R) dR`` (normalized Haar me
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -100,22 +101,24 @@ class S2Grid:
     def to_values(self, coeffs: torch.Tensor) -> torch.Tensor:
         """SH coefficients ``(..., M, c)`` -> grid values ``(..., G, c)``."""
         to_grid, _ = self.matrices(coeffs.dtype, coeffs.device)
-        if coeffs.ndim < 2 or coeffs.shape[-2] != to_grid.shape[1]:
-            raise ValueError(
-                f"coeffs must be (..., {to_grid.shape[1]}, c) for lmax={self.lmax}, "
-                f"got {tuple(coeffs.shape)}"
-            )
-        return torch.matmul(to_grid, coeffs)
+        return _transform(to_grid, coeffs, "coeffs", lambda: f"lmax={self.lmax}")
 
     def to_coeffs(self, values: torch.Tensor) -> torch.Tensor:
         """Grid values ``(..., G, c)`` -> SH coefficients ``(..., M, c)`` (quadrature)."""
         _, from_grid = self.matrices(values.dtype, values.device)
-        if values.ndim < 2 or values.shape[-2] != from_grid.shape[1]:
-            raise ValueError(
-                f"values must be (..., {from_grid.shape[1]}, c) for {self!r}, "
-                f"got {tuple(values.shape)}"
-            )
-        return torch.matmul(from_grid, values)
+        return _transform(from_grid, values, "values", self.__repr__)
+
+
+def _transform(
+    matrix: torch.Tensor, x: torch.Tensor, name: str, what: Callable[[], str]
+) -> torch.Tensor:
+    """``matrix @ x`` for ``x`` of shape ``(..., matrix.shape[1], c)``; ValueError naming ``name``
+    and the grid (``what()``, built only for the message) otherwise."""
+    if x.ndim < 2 or x.shape[-2] != matrix.shape[1]:
+        raise ValueError(
+            f"{name} must be (..., {matrix.shape[1]}, c) for {what()}, got {tuple(x.shape)}"
+        )
+    return torch.matmul(matrix, x)
 
 
 class SO3Grid:
