@@ -29,7 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "equivariance table of every layer and equivariant policy",
     ),
     "collect": ("equimanip.commands.collect", "run a scripted expert, write demos to a zarr store"),
-    "render": ("equimanip.envs.render", "GIF of an expert rollout"),
+    "render": ("equimanip.commands.render", "GIF of an expert rollout"),
     "train": ("equimanip.commands.train", "train a registered policy on a zarr store"),
     "import": (
         "equimanip.commands.dataset_import",
@@ -49,9 +49,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
 }
 BENCHES: dict[str, tuple[str, str]] = {
-    "ops": ("equimanip.bench.ops", "time equivariant ops (SO(2) conv vs tensor product, ...)"),
-    "env": ("equimanip.bench.env", "control steps per second of the benchmark tasks"),
-    "policies": ("equimanip.bench.policies", "inference latency per chunk, policies side by side"),
+    "ops": (
+        "equimanip.commands.bench_ops",
+        "time equivariant ops (SO(2) conv vs tensor product, ...)",
+    ),
+    "env": ("equimanip.commands.bench_env", "control steps per second of the benchmark tasks"),
+    "policies": (
+        "equimanip.commands.bench_policies",
+        "inference latency per chunk, policies side by side",
+    ),
 }
 
 

@@ -1,6 +1,6 @@
 import json
 
-from equimanip.bench.policies import Args, main
+from equimanip.commands.bench_policies import Args, main
 from equimanip.policies import config_class
 
 

@@ -5,7 +5,8 @@ import json
 import pytest
 import torch
 
-from equimanip.bench.ops import Args, format_table, main
+from equimanip.bench.ops import format_table
+from equimanip.commands.bench_ops import Args, main
 
 
 def test_bench_ops_quick_json(capsys):

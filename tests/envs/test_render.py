@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from equimanip.envs.render import Args, main, save_gif
+from equimanip.commands.render import Args, main
+from equimanip.envs.render import save_gif
 
 
 def test_render_writes_gif(tmp_path: Path) -> None:

@@ -2,7 +2,8 @@
 
 import pytest
 
-from equimanip.serve.bench import Args, bench, markdown
+from equimanip.commands.serve_bench import Args
+from equimanip.serve.bench import bench, markdown
 
 
 def test_bench_rows(tiny_run):

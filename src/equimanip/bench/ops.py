@@ -1,4 +1,5 @@
-"""`equimanip bench ops`: time the equivariant ops side by side, in one run.
+"""Time the equivariant ops side by side, in one run (`equimanip bench ops`: its arguments,
+the settings `run` reads, are `equimanip.commands.bench_ops.Args`).
 
 Rows (forward only, `torch.no_grad`, median of `repeats` after a warm-up):
   - `so2_conv`: equimanip's SO2Convolution (lmax, mmax, c -> c) on n_points x k edges, including
@@ -29,62 +30,16 @@ The "per-m" percentage counts the mixing blocks alone (the count issue 32 quoted
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import statistics
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import Any
 
 import torch
 
-__all__ = ["Args", "format_table", "main", "matmul_ceiling", "run", "so2_conv_flops"]
-
-
-@dataclass(kw_only=True)
-class Args:
-    """Time the SO(2) convolution against e3nn's tensor products, and SH, Wigner-D, kNN, FPS.
-
-    Example: equimanip bench ops --threads 1
-    """
-
-    quick: bool = False
-    """small sizes (a smoke run of a few seconds)"""
-    json: bool = False
-    """print the results as one JSON object instead of a table"""
-    repeats: int = 5
-    """timed repetitions per row (the median is reported)"""
-    threads: int = 0
-    """torch intra-op threads (0: leave torch's default)"""
-    lmax: int = 3
-    mmax: int = 2
-    channels: int = 32
-    points: int = 1024
-    """destination points of the convolution (each with k edges)"""
-    k: int = 16
-    cloud: int = 2048
-    """point-cloud size for kNN and FPS (FPS samples cloud // 4)"""
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("repeats", "channels", "points", "k", "cloud"):
-            v = getattr(self, name)
-            if v < 1:
-                raise ValueError(f"{name} must be >= 1, got {name}={v!r}")
-        if self.threads < 0:
-            raise ValueError(f"threads must be >= 0, got threads={self.threads!r}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got seed={self.seed!r}")
-        if self.lmax < 0:
-            raise ValueError(f"lmax must be >= 0, got lmax={self.lmax!r}")
-        if not 0 <= self.mmax <= self.lmax:
-            raise ValueError(f"mmax must be in [0, lmax={self.lmax}], got mmax={self.mmax!r}")
-        if self.k > self.cloud:
-            raise ValueError(f"k must be <= cloud, got k={self.k}, cloud={self.cloud}")
-        if self.quick:
-            self.channels, self.points, self.k, self.cloud = 8, 64, 8, 256
-            self.repeats = min(self.repeats, 3)
+__all__ = ["format_table", "matmul_ceiling", "run", "so2_conv_flops"]
 
 
 def _time_round_robin(fns: list[Callable[[], object]], repeats: list[int]) -> list[float]:
@@ -154,8 +109,11 @@ def _e3nn_layout(x: torch.Tensor, lmax: int) -> torch.Tensor:
     return torch.cat(parts, dim=1).contiguous()
 
 
-def run(args: Args) -> dict:
-    """Run every row; returns {"machine", "config", "rows": [{name, ms, size}], "ratios"}."""
+def run(args: Any) -> dict:
+    """Run every row; returns {"machine", "config", "rows": [{name, ms, size}], "ratios"}.
+
+    args: the settings (`equimanip.commands.bench_ops.Args`: quick, repeats, threads, lmax,
+    mmax, channels, points, k, cloud, seed)."""
     threads_before = torch.get_num_threads()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -165,7 +123,7 @@ def run(args: Args) -> dict:
         torch.set_num_threads(threads_before)
 
 
-def _run(args: Args) -> dict:
+def _run(args: Any) -> dict:
     from e3nn import o3
 
     from ..geometry import random_rotation_matrix
@@ -318,9 +276,3 @@ def format_table(res: dict) -> str:
         )
     lines += [f"ratio {name}: {v:.1f}x" for name, v in res["ratios"].items()]
     return "\n".join(lines)
-
-
-def main(args: Args) -> int:
-    res = run(args)
-    print(json.dumps(res, indent=2) if args.json else format_table(res))
-    return 0

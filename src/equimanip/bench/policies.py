@@ -1,4 +1,5 @@
-"""`equimanip bench policies`: inference latency per action chunk, every policy in one run.
+"""Inference latency per action chunk, every policy in one run (`equimanip bench policies`:
+`equimanip.commands.bench_policies`).
 
 Policies are built at their CPU and paper presets, fitted on a synthetic store, and timed on
 one observation (b = 1) with the median over `--repeats` calls of `predict_action`. All rows
@@ -9,10 +10,8 @@ belong to the machine they were measured on.
 from __future__ import annotations
 
 import dataclasses
-import json
 import statistics
 import time
-from dataclasses import dataclass
 
 import torch
 
@@ -63,38 +62,19 @@ def build(name: str, preset: str, scheduler: dict):
     return make_policy(cfg).eval()
 
 
-@dataclass(kw_only=True)
-class Args:
-    """Time predict_action per chunk for each policy preset (one run, same machine).
-
-    Example: equimanip bench policies --only e3flow --threads 1
-    """
-
-    repeats: int = 5
-    n_points: int = 1024
-    """points per cloud (at least what a policy samples: EquAct paper 2048)"""
-    threads: int = 1
-    only: str | None = None
-    """run only rows whose label contains this string"""
-    json: bool = False
-
-    def __post_init__(self) -> None:
-        for name in ("repeats", "n_points", "threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {name}={getattr(self, name)}")
-
-
-def main(args: Args) -> int:
-    torch.set_num_threads(args.threads)
+def time_policies(repeats: int = 5, n_points: int = 1024, only: str | None = None) -> list[dict]:
+    """One row ``{policy, points, params_M, ms_per_chunk}`` per entry of ``ROWS`` whose label
+    contains ``only``: the median over ``repeats`` calls of ``predict_action`` (b = 1, after a
+    warm-up) at the torch threads set by the caller; clouds of at least ``n_points``."""
     stores: dict[int, ReplayStore] = {}
     rows = []
     for label, name, preset, sched in ROWS:
-        if args.only and args.only not in label:
+        if only and only not in label:
             continue
         torch.manual_seed(0)
         policy = build(name, preset, sched)
         # a policy that samples a fixed number of points (EquAct's paper size: 2048) gets them
-        n = max(args.n_points, getattr(policy.config, "n_points", 0))
+        n = max(n_points, getattr(policy.config, "n_points", 0))
         if n not in stores:
             stores[n] = _store(n)
         store = stores[n]
@@ -105,7 +85,7 @@ def main(args: Args) -> int:
         times = []
         with torch.inference_mode():
             policy.predict_action(obs, generator=gen)  # warm-up
-            for _ in range(args.repeats):
+            for _ in range(repeats):
                 t0 = time.perf_counter()
                 policy.predict_action(obs, generator=gen)
                 times.append(time.perf_counter() - t0)
@@ -118,16 +98,4 @@ def main(args: Args) -> int:
                 "ms_per_chunk": 1e3 * statistics.median(times),
             }
         )
-    base = next((r["ms_per_chunk"] for r in rows if r["policy"].startswith("dp3 cpu")), None)
-    if args.json:
-        print(json.dumps(rows, indent=1))
-        return 0
-    print(f"threads={args.threads}, median of {args.repeats}, b=1")
-    print(f"{'policy':<28} {'points':>6} {'params (M)':>10} {'ms / chunk':>11} {'vs dp3 cpu':>10}")
-    for r in rows:
-        ratio = f"{r['ms_per_chunk'] / base:.2f}x" if base else "-"
-        print(
-            f"{r['policy']:<28} {r['points']:>6} {r['params_M']:>10.2f} "
-            f"{r['ms_per_chunk']:>11.1f} {ratio:>10}"
-        )
-    return 0
+    return rows

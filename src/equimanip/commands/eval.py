@@ -18,7 +18,6 @@ server's run supplies the task and the cloud settings. The token comes from
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +28,8 @@ from equimanip.eval import (
     markdown_table,
     read_run_info,
 )
+
+from ._common import note, pick
 
 __all__ = ["Args", "main"]
 
@@ -119,26 +120,18 @@ def _main(args: Args, source: object, own_task: str | None, what: str) -> int:
             source,
             task,
             settings=settings,
-            episodes=args.episodes,
-            seed_offset=args.seed_offset,
-            workers=args.workers,
             out_dir=out,
-            gifs=args.gifs,
-            max_steps=args.max_steps,
-            n_points=args.n_points,
-            allow_other_task=args.allow_other_task,
-            episode_timeout=args.episode_timeout,
-            progress=args.progress,
-            gravity_obs=args.gravity_obs,
-        )
+            **pick(args, "episodes", "seed_offset", "workers", "gifs", "max_steps", "n_points",
+                   "allow_other_task", "episode_timeout", "progress", "gravity_obs"),
+        )  # fmt: skip
     except EvaluationError as err:
         print(markdown_table(err.results))  # what finished, marked PARTIAL
         raise
     print(markdown_table(res))
-    print(
-        f"eval: wrote {res['files']['json']}, {res['files']['table']}, "
-        f"{res['files']['chart']} ({res['seconds']:.0f} s)",
-        file=sys.stderr,
+    files = res["files"]
+    note(
+        "eval",
+        f"wrote {files['json']}, {files['table']}, {files['chart']} ({res['seconds']:.0f} s)",
     )
     return 0
 

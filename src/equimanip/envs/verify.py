@@ -10,12 +10,12 @@ over the whole episode (canonical metres; `relative` = deviation / SCENE_SIZE).
 `at_rest_motion(task, setting, seed)`: in a setting whose gravity does not turn with the scene
 ("tilt"), how far each object moved between its placement and the first observation, and how far
 that first observation is from g·(the canonical first observation), both in canonical metres.
-`tilt_table(...)` runs both over tilt angles (`python -m equimanip.envs.verify tilt`).
+`tilt_table(...)` runs both over tilt angles, `symmetry_table(...)` the symmetry and success of
+every task (`python -m equimanip.commands.verify [tilt]`).
 """
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -24,7 +24,7 @@ import numpy as np
 
 from ..geometry import Sim3
 from . import TASKS, make
-from .base import SETTINGS, TILT_MAX_DEG, parse_setting, sample_transform
+from .base import SETTINGS, parse_setting, sample_transform
 
 __all__ = [
     "Rollout",
@@ -33,6 +33,7 @@ __all__ = [
     "expert_rollout",
     "expert_success_rate",
     "symmetry_report",
+    "symmetry_table",
     "tilt_table",
     "trajectory_deviation",
 ]
@@ -228,11 +229,11 @@ def tilt_table(
     return rows
 
 
-def main(n_elements: int = 10, n_seeds: int = 100) -> int:
+def symmetry_table(n_elements: int = 10, n_seeds: int = 100) -> bool:
     """`make repro-envs`: symmetry (n_elements g per setting) and expert success per task.
 
-    Prints a markdown table; exits non-zero when a task misses a floor (symmetry, or 95%
-    expert success in any setting).
+    Prints a markdown table as it goes; returns False when a task misses a floor (symmetry, or
+    95% expert success in any setting).
     """
     print(
         "| task | se3 max dev (m) | sim3 max dev (m) | expert success "
@@ -253,39 +254,4 @@ def main(n_elements: int = 10, n_seeds: int = 100) -> int:
             + " |",
             flush=True,
         )
-    return 0 if ok else 1
-
-
-def _cli(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m equimanip.envs.verify",
-        description="Symmetry and expert checks of the benchmark (no argument: symmetry + expert "
-        "success in canonical / se3 / sim3; 'tilt': expert success and at-rest motion against "
-        "the tilt angle, gravity kept world -z).",
-    )
-    ap.add_argument("what", nargs="?", choices=("symmetry", "tilt"), default="symmetry")
-    ap.add_argument("--seeds", type=int, default=100, help="episodes per row (seeds 0..N-1)")
-    ap.add_argument("--degrees", default="0,15,30,45", help="tilt angles, comma-separated")
-    ap.add_argument("--tasks", default=",".join(TASKS), help="tasks, comma-separated")
-    a = ap.parse_args(argv)
-    if a.seeds < 1:
-        ap.error(f"--seeds must be >= 1, got {a.seeds}")
-    if a.what == "symmetry":
-        return main(n_seeds=a.seeds)
-    tasks = [t.strip() for t in a.tasks.split(",") if t.strip()]
-    bad = [t for t in tasks if t not in TASKS]
-    if bad or not tasks:
-        ap.error(f"--tasks: {bad or a.tasks!r} not among {sorted(TASKS)}")
-    try:
-        degrees = [float(d) for d in a.degrees.split(",") if d.strip()]
-        for d in degrees:
-            parse_setting(f"tilt:{d:g}")
-    except ValueError as e:
-        ap.error(f"--degrees={a.degrees!r}: {e}")
-    print(f"tilt setting: gravity world -z; default largest tilt {TILT_MAX_DEG:g}°")
-    tilt_table(tasks, degrees, range(a.seeds))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(_cli())
+    return ok
