@@ -149,17 +149,11 @@ def test_args_need_a_length_and_a_sensible_override(tmp_path):
 
 
 def _field_helps() -> dict[str, str]:
-    """Each Args field's own help: the docstring under it in the source."""
-    import ast
-    import inspect
-    import textwrap
+    """Each Args field's own help (commands/train.py's HELP: the Args are built from it and
+    from TrainConfig's fields)."""
+    from equimanip.commands.train import HELP
 
-    body = ast.parse(textwrap.dedent(inspect.getsource(Args))).body[0].body
-    helps = {}
-    for field, doc in zip(body, body[1:]):
-        if isinstance(field, ast.AnnAssign) and isinstance(doc, ast.Expr):
-            helps[field.target.id] = " ".join(doc.value.value.split())
-    return helps
+    return {name: " ".join(text.split()) for name, text in HELP.items()}
 
 
 def test_train_help_shows_each_options_own_help(capsys, monkeypatch):

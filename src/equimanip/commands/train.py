@@ -15,13 +15,13 @@ hyperparameters on resume) writes nothing into the run folder, and creates none.
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import math
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import MISSING
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, get_type_hints
 
 import torch
 import tyro
@@ -36,14 +36,108 @@ from equimanip.policies import (
 )
 from equimanip.train import TrainConfig, ensure_unlocked, list_checkpoints, parse_override, train
 
+from ._common import note
+
 __all__ = ["Args", "build_policy_config", "main"]
 
 PRESETS = ("default", "cpu", "tiny")
 
+# Each option's help (tyro shows it under the option). The options marked TrainConfig are its
+# fields: their types, defaults and range checks are TrainConfig's, not copies of them here.
+_POLICY, _DATA, _OUT = (
+    "registered policy name: dp, dp3, equibot, e3flow, equact, ...",
+    "the demonstration store (zarr, the diffusion_policy layout)",
+    "the run directory (policy/, checkpoints/, log.jsonl, ...)",
+)
+_FROM_CONFIG = "TrainConfig"
+# (name, type or _FROM_CONFIG, default (MISSING: required), help), in the order of the options
+_OPTIONS: tuple[tuple[str, Any, Any, str], ...] = (
+    ("policy", str, MISSING, _POLICY),
+    ("data", Path, MISSING, _DATA),
+    ("out", Path, MISSING, _OUT),
+    ("steps", _FROM_CONFIG, None,
+     "training steps (at least one of steps / minutes; with both, whichever ends first)"),
+    ("minutes", _FROM_CONFIG, None,
+     "a wall-clock budget in minutes, the time already spent on resume included"),
+    ("batch_size", _FROM_CONFIG, None, "samples per step, over all processes"),
+    ("preset", str, "default",
+     "policy sizes: default (the paper's), cpu (the small CPU preset), tiny (test sizes)"),
+    ("set", tyro.conf.UseAppendAction[tuple[tuple[str, ...], ...]], (),
+     "policy-config overrides key=value (JSON values; nested fields with dots, e.g. "
+     "unet.down_dims=[64,128,256]); every --set adds to the list: --set a=1 --set b=2, or\n"
+     "--set a=1 b=2"),
+    ("resume", bool, False, "continue the run in out exactly (its saved policy config is used)"),
+    ("device", _FROM_CONFIG, None,
+     "auto (cuda when available, else cpu), cpu, cuda, cuda:i or mps"),
+    ("seed", _FROM_CONFIG, None, "seed of the weights, the sampler and the noise"),
+    ("lr", _FROM_CONFIG, None, "peak learning rate (AdamW, cosine schedule after the warm-up)"),
+    ("weight_decay", _FROM_CONFIG, None, "AdamW weight decay"),
+    ("warmup", _FROM_CONFIG, None, "learning-rate warm-up steps"),
+    ("grad_clip", _FROM_CONFIG, None, "clip the gradient norm to this (None: no clipping)"),
+    ("ema", _FROM_CONFIG, None, "keep an EMA of the weights; policy/ is the EMA policy"),
+    ("ckpt_every", _FROM_CONFIG, None, "steps between checkpoints (0: only at the end)"),
+    ("log_every", _FROM_CONFIG, None, "steps between log.jsonl records (0: none)"),
+    ("num_workers", _FROM_CONFIG, None, "data-loader worker processes"),
+    ("tensorboard", _FROM_CONFIG, None, "also write TensorBoard events into out"),
+    ("progress", _FROM_CONFIG, None, "show a progress bar"),
+    ("eval_every", _FROM_CONFIG, None,
+     "steps between rollouts of the EMA policy in the simulator (0: none)"),
+    ("eval_task", _FROM_CONFIG, None,
+     "the benchmark task of those rollouts (default: the store's task)"),
+    ("eval_settings", _FROM_CONFIG, None, "their settings: canonical, se3, sim3, tilt or tilt:DEG"),
+    ("eval_episodes", _FROM_CONFIG, None, "episodes per setting of each evaluation"),
+    ("eval_workers", _FROM_CONFIG, None, "evaluation worker processes"),
+    ("compile", _FROM_CONFIG, None,
+     "torch.compile the loss (the first step pays minutes of compilation, counted in minutes)"),
+    ("override", tuple[str, ...], (),
+     "on resume, the hyperparameters to change (--override lr, or --override lr,batch_size):\n"
+     "they apply from the checkpoint's step on and are recorded in <out>/overrides.json"),
+)  # fmt: skip
+# the TrainConfig fields that are options of train (the others keep TrainConfig's defaults)
+TRAIN_FIELDS = tuple(name for name, kind, _, _ in _OPTIONS if kind is _FROM_CONFIG)
+HELP = {name: text for name, _, _, text in _OPTIONS}
 
-@dataclass(kw_only=True)
-class Args:
-    """Train a policy on a demonstration store.
+
+def _fields() -> list[tuple[str, Any, Any]]:
+    hints = get_type_hints(TrainConfig)
+    config = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    out = []
+    for name, kind, default, text in _OPTIONS:
+        if kind is _FROM_CONFIG:
+            kind, default = hints[name], config[name].default
+        spec = dataclasses.field() if default is MISSING else dataclasses.field(default=default)
+        out.append((name, Annotated[kind, tyro.conf.arg(help=text)], spec))
+    return out
+
+
+def _post_init(self) -> None:
+    self.data, self.out = Path(self.data), Path(self.out)
+    if self.preset not in PRESETS:
+        raise ValueError(f"preset={self.preset!r} must be one of {PRESETS}")
+    # flat: the command line gives one tuple per --set, callers may pass strings
+    self.set = tuple(v for item in self.set for v in ((item,) if isinstance(item, str) else item))
+    for item in self.set:
+        if "=" not in item:
+            raise ValueError(f"set: {item!r} must be key=value")
+    TrainConfig.check_ranges({name: getattr(self, name) for name in TRAIN_FIELDS}, "train")
+    self.override = parse_override(self.override)
+    if self.override and not self.resume:
+        raise ValueError(
+            f"override={self.override} needs resume (it changes a resumed run's hyperparameters)"
+        )
+
+
+def _train_config(self, **changes: Any) -> TrainConfig:
+    """The TrainConfig of these arguments (``changes``: fields resolved later, e.g. eval_task)."""
+    return TrainConfig(**{**{name: getattr(self, name) for name in TRAIN_FIELDS}, **changes})
+
+
+Args = dataclasses.make_dataclass(
+    "Args",
+    _fields(),
+    kw_only=True,
+    namespace={
+        "__doc__": """Train a policy on a demonstration store.
 
     Example: equimanip train --policy dp3 --data demos.zarr --out runs/dp3 --steps 3000
     --preset cpu  (then: equimanip eval --run runs/dp3)
@@ -52,124 +146,12 @@ class Args:
     must equal the run's recorded ones: pass the same values, or name the ones to change in
     --override. Run settings (steps, minutes, ckpt_every, log_every, eval_*, device,
     num_workers, compile, progress, tensorboard) change freely: --steps / --minutes extend a run.
-    """
-
-    # Each field's help is the docstring under it (tyro shows it under its option). Keep
-    # comments out of this block: tyro gives a comment above a field to every field that
-    # follows it without a blank line (the --set comment once repeated under every option).
-    policy: str
-    """registered policy name: dp, dp3, equibot, e3flow, equact, ..."""
-    data: Path
-    """the demonstration store (zarr, the diffusion_policy layout)"""
-    out: Path
-    """the run directory (policy/, checkpoints/, log.jsonl, ...)"""
-    steps: int | None = None
-    """training steps (at least one of steps / minutes; with both, whichever ends first)"""
-    minutes: float | None = None
-    """a wall-clock budget in minutes, the time already spent on resume included"""
-    batch_size: int = 64
-    """samples per step, over all processes"""
-    preset: str = "default"
-    """policy sizes: default (the paper's), cpu (the small CPU preset), tiny (test sizes)"""
-    set: tyro.conf.UseAppendAction[tuple[tuple[str, ...], ...]] = ()
-    """policy-config overrides key=value (JSON values; nested fields with dots, e.g.
-    unet.down_dims=[64,128,256]); every --set adds to the list: --set a=1 --set b=2, or
-    --set a=1 b=2"""
-    resume: bool = False
-    """continue the run in out exactly (its saved policy config is used)"""
-    device: str = "auto"
-    """auto (cuda when available, else cpu), cpu, cuda, cuda:i or mps"""
-    seed: int = 0
-    """seed of the weights, the sampler and the noise"""
-    lr: float = 1e-4
-    """peak learning rate (AdamW, cosine schedule after the warm-up)"""
-    weight_decay: float = 1e-6
-    """AdamW weight decay"""
-    warmup: int = 500
-    """learning-rate warm-up steps"""
-    grad_clip: float | None = 1.0
-    """clip the gradient norm to this (None: no clipping)"""
-    ema: bool = True
-    """keep an EMA of the weights; policy/ is the EMA policy"""
-    ckpt_every: int = 1000
-    """steps between checkpoints (0: only at the end)"""
-    log_every: int = 50
-    """steps between log.jsonl records (0: none)"""
-    num_workers: int = 0
-    """data-loader worker processes"""
-    tensorboard: bool = False
-    """also write TensorBoard events into out"""
-    progress: bool = True
-    """show a progress bar"""
-    eval_every: int = 0
-    """steps between rollouts of the EMA policy in the simulator (0: none)"""
-    eval_task: str | None = None
-    """the benchmark task of those rollouts (default: the store's task)"""
-    eval_settings: tuple[str, ...] = ("canonical",)
-    """their settings: canonical, se3, sim3, tilt or tilt:DEG"""
-    eval_episodes: int = 10
-    """episodes per setting of each evaluation"""
-    eval_workers: int = 1
-    """evaluation worker processes"""
-    compile: bool = False
-    """torch.compile the loss (the first step pays minutes of compilation, counted in minutes)"""
-    override: tuple[str, ...] = ()
-    """on resume, the hyperparameters to change (--override lr, or --override lr,batch_size):
-    they apply from the checkpoint's step on and are recorded in <out>/overrides.json"""
-
-    def __post_init__(self) -> None:
-        self.data, self.out = Path(self.data), Path(self.out)
-        if self.preset not in PRESETS:
-            raise ValueError(f"preset={self.preset!r} must be one of {PRESETS}")
-        # flat: the command line gives one tuple per --set, callers may pass strings
-        self.set = tuple(
-            v for item in self.set for v in ((item,) if isinstance(item, str) else item)
-        )
-        for item in self.set:
-            if "=" not in item:
-                raise ValueError(f"set: {item!r} must be key=value")
-        _check_ranges(self)
-        self.override = parse_override(self.override)
-        if self.override and not self.resume:
-            raise ValueError(
-                f"override={self.override} needs resume (it changes a resumed run's "
-                "hyperparameters)"
-            )
-
-
-# (field, smallest value) of the integer arguments; None values are "not set" where allowed
-_INT_MIN = (
-    ("steps", 1),
-    ("batch_size", 1),
-    ("seed", 0),
-    ("warmup", 0),
-    ("ckpt_every", 0),
-    ("log_every", 0),
-    ("num_workers", 0),
-    ("eval_every", 0),
-    ("eval_episodes", 1),
-    ("eval_workers", 1),
+    """,
+        "__post_init__": _post_init,
+        "train_config": _train_config,
+    },
 )
-_POSITIVE = ("minutes", "lr", "grad_clip")  # finite and > 0
-_NON_NEGATIVE = ("weight_decay",)  # finite and >= 0
-
-
-def _check_ranges(args: Args) -> None:
-    """ValueError naming the first numeric argument out of its range, and its value."""
-    if args.steps is None and args.minutes is None:
-        raise ValueError("train needs steps or minutes (both are unset)")
-    for name, low in _INT_MIN:
-        value = getattr(args, name)
-        if value is not None and value < low:
-            raise ValueError(f"train: {name}={value!r} must be >= {low}")
-    for name in _POSITIVE:
-        value = getattr(args, name)
-        if value is not None and not (value > 0 and math.isfinite(value)):
-            raise ValueError(f"train: {name}={value!r} must be > 0 and finite")
-    for name in _NON_NEGATIVE:
-        value = getattr(args, name)
-        if not (value >= 0 and math.isfinite(value)):
-            raise ValueError(f"train: {name}={value!r} must be >= 0 and finite")
+Args.__module__ = __name__
 
 
 def _parse_value(text: str) -> Any:
@@ -365,37 +347,15 @@ def main(args: Args) -> int:
                 f"task is {task!r}, not one of {sorted(TASKS)})"
             )
         eval_fn = _make_eval_fn(args, task, data_info)
-    cfg = TrainConfig(
-        steps=args.steps,
-        minutes=args.minutes,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        warmup=args.warmup,
-        grad_clip=args.grad_clip,
-        ema=args.ema,
-        ckpt_every=args.ckpt_every,
-        log_every=args.log_every,
-        seed=args.seed,
-        num_workers=args.num_workers,
-        device=args.device,
-        tensorboard=args.tensorboard,
-        progress=args.progress,
-        eval_every=args.eval_every,
-        eval_task=task,
-        eval_settings=args.eval_settings,
-        eval_episodes=args.eval_episodes,
-        eval_workers=args.eval_workers,
-        compile=args.compile,
-    )
+    cfg = args.train_config(eval_task=task)
     if args.resume:
         _check_same_data(args.out / "data.json", data_info)
     n_params = sum(p.numel() for p in policy.parameters())
     if main_rank:
-        print(
-            f"train: {config.name} ({n_params:,} parameters) on {len(dataset)} samples from "
+        note(
+            "train",
+            f"{config.name} ({n_params:,} parameters) on {len(dataset)} samples from "
             f"{store.n_episodes} episodes -> {str(args.out)!r}",
-            file=sys.stderr,
         )
     # data.json is written by the trainer, with its own records, once every check passed
     res = train(
@@ -410,10 +370,10 @@ def main(args: Args) -> int:
     )
     if main_rank:
         loss = "n/a" if res.final_loss is None else f"{res.final_loss:.4g}"
-        print(
-            f"train: {res.steps} steps in {res.elapsed_s:.0f} s, final loss {loss}; policy "
-            f"saved to {str(args.out / 'policy')!r}",
-            file=sys.stderr,
+        note(
+            "train",
+            f"{res.steps} steps in {res.elapsed_s:.0f} s, final loss {loss}; policy saved to "
+            f"{str(args.out / 'policy')!r}",
         )
     return 0
 

@@ -121,24 +121,10 @@ class TrainConfig:
     compile: bool = False
 
     def __post_init__(self) -> None:
-        if self.steps is None and self.minutes is None:
-            raise ValueError("TrainConfig needs steps or minutes (both are None)")
-        if self.steps is not None and self.steps < 1:
-            raise ValueError(f"TrainConfig: {self.steps=} must be >= 1")
-        if self.minutes is not None and not (self.minutes > 0 and math.isfinite(self.minutes)):
-            raise ValueError(f"TrainConfig: {self.minutes=} must be a positive number")
-        if self.batch_size < 1:
-            raise ValueError(f"TrainConfig: {self.batch_size=} must be >= 1")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ValueError(f"TrainConfig: {self.lr=} must be > 0")
-        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
-            raise ValueError(f"TrainConfig: {self.weight_decay=} must be >= 0")
+        _check_ranges({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
+                      "TrainConfig", "self.")  # fmt: skip
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"TrainConfig: {self.betas=} must be two numbers in [0, 1)")
-        if self.seed < 0:
-            raise ValueError(f"TrainConfig: {self.seed=} must be >= 0")
-        if self.warmup < 0:
-            raise ValueError(f"TrainConfig: {self.warmup=} must be >= 0")
         if not (0.0 <= self.ema_min <= self.ema_max < 1.0):
             raise ValueError(
                 f"TrainConfig: need 0 <= ema_min <= ema_max < 1, got {self.ema_min=}, "
@@ -148,27 +134,56 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig: {self.ema_inv_gamma=} and {self.ema_power=} must be > 0"
             )
-        if self.grad_clip is not None and not (
-            self.grad_clip > 0 and math.isfinite(self.grad_clip)
-        ):
-            raise ValueError(f"TrainConfig: {self.grad_clip=} must be > 0 or None")
-        for name in ("ckpt_every", "log_every", "eval_every", "num_workers"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"TrainConfig: {name}={getattr(self, name)!r} must be >= 0")
-        if self.keep_checkpoints < 1:
-            raise ValueError(f"TrainConfig: {self.keep_checkpoints=} must be >= 1")
-        if self.eval_every > 0 and self.eval_episodes < 1:
-            raise ValueError(f"TrainConfig: {self.eval_episodes=} must be >= 1")
-        if self.eval_workers < 1:
-            raise ValueError(f"TrainConfig: {self.eval_workers=} must be >= 1")
-        if self.calibration_steps < 1:
-            raise ValueError(f"TrainConfig: {self.calibration_steps=} must be >= 1")
         if self.device != "auto" and not (
             self.device == "cpu" or self.device.startswith("cuda") or self.device == "mps"
         ):
             raise ValueError(f"TrainConfig: {self.device=} must be auto, cpu, cuda[:i] or mps")
         self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
         self.eval_settings = tuple(self.eval_settings)
+
+    @staticmethod
+    def check_ranges(values: Mapping[str, Any], who: str = "TrainConfig", prefix: str = "") -> None:
+        """ValueError naming the first numeric setting of ``values`` (a subset of the fields:
+        those missing are skipped) out of its range, and its value: ``"{who}: {prefix}{name}=
+        {value!r} must be ..."``; also when neither ``steps`` nor ``minutes`` is set. The
+        ranges ``__post_init__`` holds every config to, for a caller that checks its own
+        arguments before it builds one (``equimanip train``)."""
+        _check_ranges(values, who, prefix)
+
+
+# (field, smallest value) of the integer settings; None is "not set" where the field allows it
+INT_MIN = (
+    ("steps", 1),
+    ("batch_size", 1),
+    ("seed", 0),
+    ("warmup", 0),
+    ("ckpt_every", 0),
+    ("keep_checkpoints", 1),
+    ("log_every", 0),
+    ("num_workers", 0),
+    ("eval_every", 0),
+    ("eval_episodes", 1),
+    ("eval_workers", 1),
+    ("calibration_steps", 1),
+)
+POSITIVE = ("minutes", "lr", "grad_clip")  # finite and > 0 (or None where allowed)
+NON_NEGATIVE = ("weight_decay",)  # finite and >= 0
+
+
+def _check_ranges(values: Mapping[str, Any], who: str, prefix: str) -> None:
+    if values.get("steps") is None and values.get("minutes") is None:
+        raise ValueError(f"{who} needs steps or minutes (both are unset)")
+    for name, low in INT_MIN:
+        value = values.get(name)
+        if value is not None and value < low:
+            raise ValueError(f"{who}: {prefix}{name}={value!r} must be >= {low}")
+    for name in POSITIVE:
+        value = values.get(name)
+        if value is not None and not (value > 0 and math.isfinite(value)):
+            raise ValueError(f"{who}: {prefix}{name}={value!r} must be > 0 and finite")
+    for name in NON_NEGATIVE:
+        if name in values and not (values[name] >= 0 and math.isfinite(values[name])):
+            raise ValueError(f"{who}: {prefix}{name}={values[name]!r} must be >= 0 and finite")
 
 
 def parse_override(items: Iterable[str]) -> tuple[str, ...]:
