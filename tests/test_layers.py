@@ -1,9 +1,11 @@
-"""The package's shape as DESIGN.md draws it: a lower layer never imports a higher one, and no
-policy family imports another (shared parts live in ``policies/components``).
+"""The package's shape as DESIGN.md draws it: a lower layer never imports a higher one, no
+policy family imports another (shared parts live in ``policies/components``), no two modules of
+one package import each other (directly or round a longer circle), and data does not import envs
+(collecting demonstrations in the simulator is wired in ``commands/collect.py``).
 
-Every ``import`` of every module counts, lazy ones inside functions included. The exceptions
-that exist today are listed by file: a new one fails the test, and so does a listed one that is
-gone (then strike it from the list).
+Every ``import`` of every module counts, lazy ones inside functions included. Exceptions would
+be listed by file in KNOWN_UPWARD (none are left): a new one fails the test, and so does a
+listed one that is gone (then strike it from the list).
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ ROOT = Path(__file__).resolve().parents[1] / "src" / "equimanip"
 # lowest first (DESIGN.md, "Layers"); the top-level modules (cli.py, __main__.py) are "cli"
 ORDER = ("io", "geometry", "reps", "nn", "testing", "envs", "data", "policies", "train", "eval",
          "bench", "serve", "view", "commands", "cli")  # fmt: skip
-# (file, the higher layer it imports): to be moved to commands/ (issue: every command on one floor)
-KNOWN_UPWARD = {("eval/cli.py", "serve")}
+# (file, the higher layer it imports): none since every command moved to commands/
+KNOWN_UPWARD: set[tuple[str, str]] = set()
 FAMILIES = tuple(
     p.name for p in (ROOT / "policies").iterdir() if p.is_dir() and (p / "__init__.py").exists()
     and p.name != "components"
@@ -70,9 +72,10 @@ def test_the_scan_sees_the_package():
     assert ("equimanip", "nn") in _imports(ROOT / "testing" / "_cases.py")
 
 
-def test_no_import_runs_up_the_layers():
+def _upward(paths: list[Path]) -> set[tuple[str, str]]:
+    """(file, the higher layer it imports) for each import that runs up the layer order."""
     found = set()
-    for path in _sources():
+    for path in paths:
         me = _layer(_module(path))
         if me is None:
             continue
@@ -80,6 +83,11 @@ def test_no_import_runs_up_the_layers():
             them = _layer(target)
             if them is not None and ORDER.index(them) > ORDER.index(me):
                 found.add((str(path.relative_to(ROOT)), them))
+    return found
+
+
+def test_no_import_runs_up_the_layers():
+    found = _upward(_sources())
     assert found - KNOWN_UPWARD == set(), (
         f"imports up the layer order: {sorted(found - KNOWN_UPWARD)}"
     )
@@ -108,3 +116,78 @@ def test_the_check_fails_on_a_family_importing_another(tmp_path, monkeypatch):
     monkeypatch.setattr(__import__(__name__), "ROOT", fake)
     got = _imports(fake / "policies" / "alpha" / "model.py")
     assert ("equimanip", "policies", "beta", "model") in got
+
+
+def test_the_check_fails_on_an_import_up_the_layers(tmp_path, monkeypatch):
+    """The upward scan is not vacuous: envs importing data (above it) and eval importing serve
+    are caught, lazy or not; data importing envs runs down (test_data_does_not_import_envs)."""
+    fake = tmp_path / "equimanip"
+    for pkg in ("data", "envs", "eval", "serve"):
+        (fake / pkg).mkdir(parents=True)
+        (fake / pkg / "__init__.py").write_text("")
+    (fake / "envs" / "tasks.py").write_text("def f():\n    from ..data import store\n")
+    (fake / "data" / "collect.py").write_text("from ..envs import make\n")  # down: allowed
+    (fake / "eval" / "cli.py").write_text("import equimanip.serve.client\n")
+    monkeypatch.setattr(__import__(__name__), "ROOT", fake)
+    got = _upward(sorted(fake.rglob("*.py")))
+    assert got == {("envs/tasks.py", "data"), ("eval/cli.py", "serve")}
+
+
+def _internal_graph(package: str) -> dict[str, set[str]]:
+    """module -> the modules of the same package (one level, e.g. ``testing/check.py``) it
+    imports; ``from . import name`` counts as importing the module ``name``."""
+    base = ("equimanip", package)
+    files = {p.stem: p for p in sorted((ROOT / package).glob("*.py")) if p.stem != "__init__"}
+    graph: dict[str, set[str]] = {}
+    for stem, path in files.items():
+        graph[stem] = {
+            t[2] for t in _imports(path) if len(t) >= 3 and t[:2] == base and t[2] in files
+        } - {stem}
+    return graph
+
+
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Every import circle of ``graph``, each once (as the path from its smallest member)."""
+    out: list[list[str]] = []
+    seen: set[frozenset[str]] = set()
+
+    def walk(start: str, node: str, path: list[str]) -> None:
+        for nxt in sorted(graph.get(node, ())):
+            if nxt == start:
+                key = frozenset(path)
+                if key not in seen:
+                    seen.add(key)
+                    out.append([*path, start])
+            elif nxt > start and nxt not in path:
+                walk(start, nxt, [*path, nxt])
+
+    for start in sorted(graph):
+        walk(start, start, [start])
+    return out
+
+
+PACKAGES = sorted(p.name for p in ROOT.iterdir() if p.is_dir() and (p / "__init__.py").exists())
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_import_circle_inside_a_package(package):
+    circles = _circles(_internal_graph(package))
+    assert not circles, f"modules of {package}/ that import each other: {circles}"
+
+
+def test_the_circle_check_finds_a_circle():
+    assert _circles({"check": {"_cases"}, "_cases": {"check"}, "x": {"check"}}) == [
+        ["_cases", "check", "_cases"]
+    ]
+    assert _circles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == [["a", "b", "c", "a"]]
+    assert _circles({"a": {"b"}, "b": set()}) == []
+
+
+def test_data_does_not_import_envs():
+    bad = sorted(
+        f"{path.relative_to(ROOT)} -> {'.'.join(t)}"
+        for path in sorted((ROOT / "data").rglob("*.py"))
+        for t in _imports(path)
+        if len(t) >= 2 and t[1] == "envs"
+    )
+    assert not bad, bad
