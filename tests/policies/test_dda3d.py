@@ -30,7 +30,7 @@ def _store(n_episodes=4, n_points=40, seed=0) -> ReplayStore:
 
 
 def _tiny(**kw) -> DDA3DConfig:
-    return DDA3DConfig(**{**DDA3DConfig.presets["tiny"], **kw})
+    return DDA3DConfig(**{**DDA3DConfig.presets["tiny"], "obs_keys": KEYS, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +135,7 @@ def test_bad_input_is_named_before_the_network_runs(policy, store, monkeypatch):
     with pytest.raises(ValueError, match=r"batch\['action'\]"):
         policy.compute_loss({**batch, "action": batch["action"][..., :9]})
     unfitted = make_policy(_tiny())
-    with pytest.raises(ValueError, match="not fitted"):
+    with pytest.raises(ValueError, match="statistic for key .* is missing"):
         unfitted.predict_action(
             {k: v.float() if v.is_floating_point() else v for k, v in obs.items()}
         )

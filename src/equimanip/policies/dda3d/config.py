@@ -64,8 +64,9 @@ class DDA3DConfig(PolicyConfig):
     max_keyframes: int = 12
 
     presets: ClassVar[dict[str, dict[str, Any]]] = {
-        # tests: 32 context points, one layer each, a learned language table
+        # tests: 32 context points, one layer each, a learned language table, no colours
         "tiny": dict(
+            obs_keys=("point_cloud", "agent_pos"),
             n_points=32,
             dim=24,
             heads=2,

@@ -171,10 +171,13 @@ class DDA3DPolicy(Policy):
         )
 
     def _check_fitted(self) -> None:
+        if torch.compiler.is_compiling():  # the trainer checks eagerly first
+            return
         if not self.fitted:
             raise ValueError(
-                f"policy {self.config.name!r} is not fitted (reference spread, position scale, "
-                "language table): call policy.fit_normalizer(dataset) first"
+                f"policy {self.config.name!r}: normalizer statistic for key 'point_cloud' (the "
+                "reference spread, the position scale; and the language table) is missing: call "
+                "policy.fit_normalizer(dataset) first"
             )
 
     def _read_obs(self, obs: Mapping[str, Any]) -> dict[str, Tensor]:
