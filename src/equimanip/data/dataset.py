@@ -58,6 +58,19 @@ def _to_torch(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x))
 
 
+def _episode_indices(store, episodes, owner: str) -> np.ndarray:
+    """The episodes a dataset samples from: ``episodes`` as int64 (all the store's if None);
+    ValueError naming ``owner`` when it is empty."""
+    out = (
+        np.arange(store.n_episodes)
+        if episodes is None
+        else np.asarray(episodes, dtype=np.int64).reshape(-1)
+    )
+    if out.size == 0:
+        raise ValueError(f"{owner}: episodes is empty")
+    return out
+
+
 class SequenceDataset(Dataset):
     """Windows of (n_obs_steps observations, horizon actions) from chosen episodes.
 
@@ -96,13 +109,7 @@ class SequenceDataset(Dataset):
         store.require((*self.obs_keys, action_key), needed_by=needed_by)
         for k in (*self.obs_keys, action_key):
             store[k]  # load now, before DataLoader workers fork (one copy, shared)
-        self.episodes = (
-            np.arange(store.n_episodes)
-            if episodes is None
-            else np.asarray(episodes, dtype=np.int64).reshape(-1)
-        )
-        if self.episodes.size == 0:
-            raise ValueError("SequenceDataset: episodes is empty")
+        self.episodes = _episode_indices(store, episodes, "SequenceDataset")
         pad_before, pad_after = n_obs_steps - 1, n_action_steps - 1
         rows = []
         for e in self.episodes:
@@ -222,13 +229,7 @@ class KeyframeDataset(Dataset):
         self.store = store
         self.obs_keys = tuple(obs_keys)
         store.require(self.obs_keys, needed_by=needed_by)
-        self.episodes = (
-            np.arange(store.n_episodes)
-            if episodes is None
-            else np.asarray(episodes, dtype=np.int64).reshape(-1)
-        )
-        if self.episodes.size == 0:
-            raise ValueError("KeyframeDataset: episodes is empty")
+        self.episodes = _episode_indices(store, episodes, "KeyframeDataset")
         per_episode = self._keyframes(keyframes, rule)  # before require: its message is clearer
         store.require(("agent_pos", "action"), needed_by=needed_by)
         for k in (*self.obs_keys, "agent_pos", "action"):

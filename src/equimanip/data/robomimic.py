@@ -248,17 +248,23 @@ def _frame_hint(source: str, frame: str) -> str:
     )
 
 
-def _env_args(data, where: str) -> dict[str, Any]:
-    raw = data.attrs.get("env_args")
+def _json_attr(node, name: str, what: str) -> dict[str, Any]:
+    """An hdf5 attribute holding a JSON object ({} when absent or not an object); ValueError
+    starting with ``what`` when it is not JSON."""
+    raw = node.attrs.get(name)
     if raw is None:
         return {}
     if isinstance(raw, bytes):
         raw = raw.decode()
     try:
-        args = json.loads(raw)
+        value = json.loads(raw)
     except ValueError as e:
-        raise ValueError(f"{where}: data attrs 'env_args' is not JSON ({e})") from e
-    return args if isinstance(args, dict) else {}
+        raise ValueError(f"{what} is not JSON ({e})") from e
+    return value if isinstance(value, dict) else {}
+
+
+def _env_args(data, where: str) -> dict[str, Any]:
+    return _json_attr(data, "env_args", f"{where}: data attrs 'env_args'")
 
 
 def _refuse_two_arms(env_args: dict, where: str) -> None:
@@ -361,16 +367,7 @@ def _cameras(demo, wanted: str | None, where: str, notes: list[str]) -> list[str
 
 
 def _camera_info(demo, where: str) -> dict[str, Any]:
-    raw = demo.attrs.get("camera_info")
-    if raw is None:
-        return {}
-    if isinstance(raw, bytes):
-        raw = raw.decode()
-    try:
-        info = json.loads(raw)
-    except ValueError as e:
-        raise ValueError(f"{where}: {demo.name} attrs camera_info is not JSON ({e})") from e
-    return info if isinstance(info, dict) else {}
+    return _json_attr(demo, "camera_info", f"{where}: {demo.name} attrs camera_info")
 
 
 def _wrist_key(demo, wanted: str, where: str) -> str | None:

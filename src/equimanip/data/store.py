@@ -660,6 +660,15 @@ def _check_episode_ends(ends: np.ndarray, where: str) -> None:
         )
 
 
+def _read_int_array(arr, key: str, path: Path, crcs) -> np.ndarray:
+    """The whole 1-D integer array ``key`` (checksums verified) as int64."""
+    if arr.ndim != 1 or arr.dtype.kind not in "iu":
+        raise StoreError(
+            f"{_where(path)}: {key} must be a 1-D integer array; got {arr.dtype}{tuple(arr.shape)}"
+        )
+    return _read(arr, key, arr.shape[0], path, crcs=crcs.get(key)).astype(np.int64)
+
+
 def _read_episode_ends(meta: Mapping[str, Any], path: Path, crcs) -> np.ndarray:
     arr = meta.get("meta/episode_ends")
     if arr is None:
@@ -668,13 +677,7 @@ def _read_episode_ends(meta: Mapping[str, Any], path: Path, crcs) -> np.ndarray:
         raise StoreError(
             f"{_where(path)} has no 'meta/episode_ends' (not in diffusion_policy layout)"
         )
-    if arr.ndim != 1 or arr.dtype.kind not in "iu":
-        raise StoreError(
-            f"{_where(path)}: meta/episode_ends must be a 1-D integer array; got "
-            f"{arr.dtype}{tuple(arr.shape)}"
-        )
-    ends = _read(arr, "meta/episode_ends", arr.shape[0], path, crcs=crcs.get("meta/episode_ends"))
-    ends = ends.astype(np.int64)
+    ends = _read_int_array(arr, "meta/episode_ends", path, crcs)
     _check_episode_ends(ends, _where(path))
     return ends
 
@@ -696,13 +699,7 @@ def _read_keyframes(arr, n_steps: int, path: Path, crcs) -> np.ndarray | None:
     """Keyframes before ``n_steps`` (later ones belong to an uncommitted append)."""
     if arr is None:
         return None
-    if arr.ndim != 1 or arr.dtype.kind not in "iu":
-        raise StoreError(
-            f"{_where(path)}: meta/keyframes must be a 1-D integer array; got "
-            f"{arr.dtype}{tuple(arr.shape)}"
-        )
-    kf = _read(arr, "meta/keyframes", arr.shape[0], path, crcs=crcs.get("meta/keyframes"))
-    kf = kf.astype(np.int64)
+    kf = _read_int_array(arr, "meta/keyframes", path, crcs)
     return kf[kf < n_steps]
 
 

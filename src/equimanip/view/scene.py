@@ -11,6 +11,7 @@ finger command 1 (+1 close, -1 open). Step t holds the observation before action
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,22 +102,22 @@ def open_view_store(path: str | os.PathLike) -> ReplayStore:
 
 def check_episode(store: ReplayStore, episode: int) -> int:
     """``episode`` if it indexes one of the store's episodes, else ValueError naming it."""
-    if not 0 <= episode < store.n_episodes:
-        raise ValueError(
-            f"episode={episode} is out of range: {_where(store)} has {store.n_episodes} "
-            f"episode(s), 0..{store.n_episodes - 1}"
-        )
-    return int(episode)
+    n = store.n_episodes
+    return _in_range("episode", episode, n, lambda: f"{_where(store)} has {n} episode(s)")
 
 
 def check_step(scene: EpisodeScene, step: int) -> int:
     """``step`` if it is a step of the scene's episode, else ValueError naming it."""
-    if not 0 <= step < scene.n_steps:
-        raise ValueError(
-            f"step={step} is out of range: episode {scene.episode} has {scene.n_steps} "
-            f"steps, 0..{scene.n_steps - 1}"
-        )
-    return int(step)
+    n = scene.n_steps
+    return _in_range("step", step, n, lambda: f"episode {scene.episode} has {n} steps")
+
+
+def _in_range(name: str, value: int, n: int, has: Callable[[], str]) -> int:
+    """``value`` as an int if ``0 <= value < n``, else ValueError: ``name=value`` is out of
+    range, ``has()``, and the valid range."""
+    if not 0 <= value < n:
+        raise ValueError(f"{name}={value} is out of range: {has()}, 0..{n - 1}")
+    return int(value)
 
 
 def _where(store: ReplayStore) -> str:
