@@ -25,7 +25,7 @@ RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
 DP3_FLAGS := --lr 3e-4
 EQUIBOT_FLAGS := --lr 1e-3 --compile
 
-.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact repro-tilt
+.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact repro-dda3d repro-tilt
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -60,7 +60,7 @@ bench: $(STAMP)
 	$(EQ) bench ops --threads 1
 	$(EQ) bench env
 
-repro: repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact
+repro: repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact repro-dda3d
 
 # symmetry of every task (10 random g per setting) and expert success over 100 seeds; then the
 # tilt setting's expert success and at-rest motion against the tilt angle (docs/benchmark.md)
@@ -164,6 +164,18 @@ repro-equact: $(RUNS)/$(EQUACT_STORE).zarr
 	  $(EQUACT_FLAGS) --no-progress --data $< --out $(RUNS)/$(EQUACT_RUN) --minutes $(MINUTES_EQUACT)
 	for task in $(ALL_TASKS); do \
 	  $(EQ) eval --run $(RUNS)/$(EQUACT_RUN) --task $$task --settings $(EVAL_SETTINGS) \
+	    --episodes $(EQUACT_EPISODES) --workers 2 --no-progress || exit 1; \
+	done
+
+# DDA3D, the non-equivariant keyframe baseline (docs/dda3d.md), on EquAct's store and budget
+# (the same batch, learning rate and warm-up), evaluated as EquAct is
+DDA3D_RUN ?= dda3d_multi6
+repro-dda3d: $(RUNS)/$(EQUACT_STORE).zarr
+	$(BIN)/pip install --quiet -e '.[language]'
+	OMP_NUM_THREADS=1 $(EQ) train --policy dda3d --preset cpu --batch-size 8 --lr 5e-4 --warmup 200 \
+	  --no-progress --data $< --out $(RUNS)/$(DDA3D_RUN) --minutes $(MINUTES_EQUACT)
+	for task in $(ALL_TASKS); do \
+	  $(EQ) eval --run $(RUNS)/$(DDA3D_RUN) --task $$task --settings $(EVAL_SETTINGS) \
 	    --episodes $(EQUACT_EPISODES) --workers 2 --no-progress || exit 1; \
 	done
 

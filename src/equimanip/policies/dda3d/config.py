@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from .._validate import check_bool, check_int, check_number
 from ..base import PolicyConfig
 from ..components.flow import FlowConfig
 from ..components.language import LanguageConfig, resolve_language_encoder
@@ -106,8 +106,8 @@ class DDA3DConfig(PolicyConfig):
             raise ValueError(f"DDA3DConfig.obs_keys: {extra} not observed; dda3d reads {_OBS_KEYS}")
         for f in ("n_points", "dim", "heads", "context_layers", "denoiser_layers",
                   "max_keyframes"):  # fmt: skip
-            _int(f, getattr(self, f), 1)
-        _int("input_points", self.input_points, 0)
+            check_int("DDA3DConfig", f, getattr(self, f))
+        check_int("DDA3DConfig", "input_points", self.input_points, 0)
         if self.input_points and self.input_points < self.n_points:
             raise ValueError(
                 f"DDA3DConfig: {self.input_points=} must be 0 (all) or >= {self.n_points=}"
@@ -118,14 +118,13 @@ class DDA3DConfig(PolicyConfig):
                 "rotary code's channel pairs, a third per axis)"
             )
         for f in ("min_wavelength", "max_wavelength", "rot_loss_weight"):
-            _float(f, getattr(self, f), positive=True)
-        _float("pos_scale", self.pos_scale, positive=False)
+            check_number("DDA3DConfig", f, getattr(self, f))
+        check_number("DDA3DConfig", "pos_scale", self.pos_scale, strict=False)
         if self.min_wavelength > self.max_wavelength:
             raise ValueError(
                 f"DDA3DConfig: {self.min_wavelength=} must be <= {self.max_wavelength=}"
             )
-        if not isinstance(self.random_input_points, bool):
-            raise ValueError(f"DDA3DConfig.{self.random_input_points=} must be a bool")
+        check_bool("DDA3DConfig", "random_input_points", self.random_input_points)
         if isinstance(self.flow, dict):
             self.flow = FlowConfig(**self.flow)
         if isinstance(self.language, dict):
@@ -134,16 +133,3 @@ class DDA3DConfig(PolicyConfig):
             raise ValueError("DDA3DConfig: flow and language must be FlowConfig, LanguageConfig")
         # the saved config names the encoder the weights were trained with
         self.language.encoder = resolve_language_encoder(self.language.encoder)
-
-
-def _int(name: str, v: Any, lo: int) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ValueError(f"DDA3DConfig.{name}={v!r} must be an int >= {lo}")
-
-
-def _float(name: str, v: Any, *, positive: bool) -> None:
-    ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-    if not ok or (v <= 0 if positive else v < 0):
-        raise ValueError(
-            f"DDA3DConfig.{name}={v!r} must be a finite number {'>' if positive else '>='} 0"
-        )
