@@ -8,6 +8,7 @@ from _policy_helpers import random_world_batch
 from equimanip.data import make_synthetic_store
 from equimanip.policies import load_policy, make_policy, save_policy
 from equimanip.policies.components import FlowConfig, SchedulerConfig
+from equimanip.policies.components.chunks import unflat_chunk
 from equimanip.policies.e3flow import (
     E3FlowConfig,
     SDPConfig,
@@ -16,7 +17,7 @@ from equimanip.policies.e3flow import (
     e3flow_preset,
     sdp_preset,
 )
-from equimanip.policies.e3flow.model import ACTION_KEY, _unflat
+from equimanip.policies.e3flow.model import ACTION_KEY
 from equimanip.policies.equivariance import policy_equivariance_error, transform_obs
 from equimanip.testing import (
     SH,
@@ -441,7 +442,7 @@ def test_normaliser_covers_every_training_window_and_stays_isotropic():
     batch = ds.get_batch(list(range(len(ds))))
     cnd = pol.condition(batch)
     x = pol._canonical_action(batch["action"], cnd)  # (W, h, 10) normalized canonical
-    norms = _unflat(x)[0][..., 0, :].norm(dim=-1)
+    norms = unflat_chunk(x)[0][..., 0, :].norm(dim=-1)
     assert float(norms.max()) <= 1.0 + 1e-5 and float(norms.max()) > 0.5
     scale = pol.normalizer.scale_of(ACTION_KEY)
     torch.testing.assert_close(scale[:3], scale[:1].expand(3))

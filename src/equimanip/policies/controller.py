@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from .components.rollout import frame_tensors, predict_in_eval_mode
+
 __all__ = ["ChunkedController"]
 
 
@@ -77,17 +79,7 @@ class ChunkedController:
     # and returns the action. ``act(obs)`` is ``end_act(predict(begin_act(obs)))``.
     def begin_act(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor] | None:
         """Record one frame; ``{key: (1, n_obs_steps, ...)}`` if the queue is empty."""
-        device = next(self.policy.buffers()).device
-        frame = {}
-        for k in self.obs_keys:
-            if k not in obs:
-                raise ValueError(
-                    f"ChunkedController: observation lacks key {k!r}; got {sorted(obs)}"
-                )
-            x = torch.as_tensor(np.asarray(obs[k]) if not torch.is_tensor(obs[k]) else obs[k])
-            if x.is_floating_point():
-                x = x.to(torch.float32)
-            frame[k] = x.to(device)
+        frame = frame_tensors(obs, self.obs_keys, self.policy, "ChunkedController")
         if not self._history:
             for _ in range(self.n_obs_steps):
                 self._history.append(frame)
@@ -107,9 +99,4 @@ class ChunkedController:
         return self._queue.popleft()
 
     def _predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        was_training = self.policy.training
-        self.policy.eval()
-        with torch.no_grad():
-            chunk = self.policy.predict_action(batch, generator=self.generator)
-        self.policy.train(was_training)
-        return chunk
+        return predict_in_eval_mode(self.policy, batch, self.generator)

@@ -49,6 +49,8 @@ from equimanip.geometry import (
     rotation_6d_to_matrix,
 )
 
+from .components.rollout import frame_tensors, predict_in_eval_mode
+
 __all__ = ["DEFAULT_MAX_KEYFRAMES", "EXPERT_ROT_STEP", "EXPERT_STEP", "KeyframeController"]
 
 # the scripted expert's default speed per 10 Hz control tick (envs.expert.Waypoint.step /
@@ -233,29 +235,15 @@ class KeyframeController:
         self._held = 0
 
     def _policy_input(self, obs: Mapping[str, Any]) -> dict[str, Any]:
-        device = next(self.policy.buffers(), torch.empty(0)).device
-        batch: dict[str, Any] = {}
-        for k in self.obs_keys:
-            if k not in obs:
-                raise ValueError(
-                    f"KeyframeController: observation lacks key {k!r}; got {sorted(obs)}"
-                )
-            x = torch.as_tensor(np.asarray(obs[k]) if not torch.is_tensor(obs[k]) else obs[k])
-            if x.is_floating_point():
-                x = x.to(torch.float32)
-            batch[k] = x.to(device)[None, None]  # (1, 1, ...)
+        frame = frame_tensors(obs, self.obs_keys, self.policy, "KeyframeController")
+        batch: dict[str, Any] = {k: x[None, None] for k, x in frame.items()}  # (1, 1, ...)
         text = self.instruction if self.instruction is not None else obs.get("instruction")
         if text is not None:
             batch["instruction"] = [str(text)]
         return batch
 
     def _predict_batch(self, batch: dict[str, Any]) -> torch.Tensor:
-        was_training = self.policy.training
-        self.policy.eval()
-        with torch.no_grad():
-            out = self.policy.predict_action(batch, generator=self.generator)
-        self.policy.train(was_training)
-        return out
+        return predict_in_eval_mode(self.policy, batch, self.generator)
 
     def _keyframe(self, out: torch.Tensor) -> np.ndarray:
         if tuple(out.shape) != (1, 1, 10):

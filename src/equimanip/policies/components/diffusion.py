@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .chunks import initial_noise
+
 __all__ = ["DiffusionSampler", "SchedulerConfig"]
 
 _KINDS = ("ddpm", "ddim")
@@ -118,14 +120,10 @@ class DiffusionSampler:
         ``denoise(x (b, ...), t (b,) int64) -> model output`` (noise or clean sample,
         per ``prediction_type``). With the same generator state the result is identical.
         """
-        if noise is None:
-            x = torch.randn(shape, generator=generator, device=device, dtype=dtype)
-        else:
-            if tuple(noise.shape) != tuple(shape):
-                raise ValueError(
-                    f"DiffusionSampler.sample: noise shape {tuple(noise.shape)} != {shape=}"
-                )
-            x = noise.clone()
+        x = initial_noise(
+            shape, noise, generator=generator, device=device, dtype=dtype,
+            who="DiffusionSampler.sample",
+        )  # fmt: skip
         sched = self._infer
         sched.set_timesteps(self.config.num_inference_steps, device=x.device)
         kwargs = {"generator": generator} if self.config.kind == "ddpm" else {"eta": 0.0}

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .chunks import initial_noise
+
 __all__ = ["FlowConfig", "FlowSampler"]
 
 INTEGRATORS = ("euler", "midpoint")
@@ -136,14 +138,10 @@ class FlowSampler:
         (or Gaussian noise of ``shape`` drawn with ``generator``) to tau = 1, in
         ``num_inference_steps`` equal steps. Deterministic given the noise.
         """
-        if noise is None:
-            x = torch.randn(shape, generator=generator, device=device, dtype=dtype)
-        else:
-            if tuple(noise.shape) != tuple(shape):
-                raise ValueError(
-                    f"FlowSampler.sample: noise shape {tuple(noise.shape)} != {shape=}"
-                )
-            x = noise.clone()
+        x = initial_noise(
+            shape, noise, generator=generator, device=device, dtype=dtype,
+            who="FlowSampler.sample",
+        )  # fmt: skip
         n = self.config.num_inference_steps
         b, dt = x.shape[0], 1.0 / n
 

@@ -1,6 +1,7 @@
-"""Input checks every family shares: finite tensors, and a point cloud's centroid and spread.
+"""Input checks every family shares: finite tensors, a point cloud's centroid and spread, and
+the unit direction of gravity.
 
-Both name the offending batch key and value (a NaN, an empty or degenerate cloud) before any
+They name the offending batch key and value (a NaN, an empty or degenerate cloud) before any
 layer sees it. The centroid and spread are computed in float64, so world coordinates far from
 the origin keep their precision (the networks see the cloud only after centring).
 """
@@ -10,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["check_finite", "check_point_cloud"]
+__all__ = ["check_finite", "check_point_cloud", "unit_gravity"]
 
 # A cloud is degenerate when its mean distance to its centroid is at most the rounding noise of
 # its own coordinates (this many units in the last place of the largest coordinate, in the dtype
@@ -73,3 +74,15 @@ def check_point_cloud(points: Tensor, k: int, name: str = "point_cloud") -> tupl
             f"{hint}, so its scale cannot be normalised"
         )
     return centroid, spread
+
+
+def unit_gravity(g: Tensor) -> Tensor:
+    """Observed gravity (..., 3) -> its unit "down" direction (..., 3), in g's dtype;
+    ValueError on a zero vector (skipped while ``torch.compile`` traces)."""
+    norm = g.norm(dim=-1, keepdim=True)
+    if not torch.compiler.is_compiling() and bool((norm < 1e-6).any()):
+        raise ValueError(
+            f"observation 'gravity' has a zero vector (norm {float(norm.min()):.3g}): "
+            "it must be the direction of gravity"
+        )
+    return g / norm

@@ -1,6 +1,6 @@
 """E3Flow (CVPR 2026) and SDP, its baseline: SH point encoder -> SDTU -> flow / diffusion.
 
-    point_cloud (b, t, n, 3) ── latest frame, evenly spaced encoder_points ──┐
+    point_cloud (b, t, n, 3) ── latest frame, evenly spaced input_points ────┐
     agent_pos (b, t, 13): gripper position c (latest) -> centre (float64)    │
     scale σ = spread of the latest cloud / ref_size (fitted)                  │
     canonical points (x - c) / σ (float64) ──SHPointEncoder──> (b, M, cond_channels) at c
@@ -27,7 +27,7 @@ Gaussian is isotropic, so the distribution is unchanged and the same seed maps `
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -35,13 +35,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ...geometry import rotation_6d_to_matrix
 from ...nn import (
     EquivariantLinear,
     FeatureEnhancement,
-    evenly_spaced,
     gather_points,
-    subset_indices,
 )
 from ..base import Policy, register_policy
 from ..components import (
@@ -54,10 +51,27 @@ from ..components.canon import (
     ACTION_COMPONENTS,
     AGENT_POS_COMPONENTS,
     canonicalize,
-    decanonicalize,
     normalizer_layout,
 )
-from ..components.inputs import check_finite, check_point_cloud
+from ..components.chunks import (
+    N_VEC,
+    flat_chunk,
+    from_canonical,
+    latest_gripper_frame,
+    sample_in_frame,
+    to_canonical,
+    unflat_chunk,
+)
+from ..components.fitting import (
+    InputPoints,
+    as_float64,
+    check_fit_cloud,
+    check_fit_width,
+    fit_canonical_normalizer,
+    fit_steps,
+    fit_store,
+)
+from ..components.inputs import check_finite, check_point_cloud, unit_gravity
 from .config import GRIPPER_AXES, E3FlowConfig, SDPConfig, SphericalPolicyConfig
 from .encoder import SHPointEncoder, pack_sh
 from .unet import SHConditionalUnet1d
@@ -66,17 +80,10 @@ __all__ = ["E3FlowPolicy", "SDPPolicy", "SphericalPolicy"]
 
 AGENT_KEY = "agent_pos_canonical"
 ACTION_KEY = "action_canonical"
-_N_VEC = 3  # position, x axis, y axis (action and agent_pos alike)
-_FIT_MAX_FRAMES = 4096
 WRIST_HINT = (
     "record it with `equimanip collect` (its --wrist-rgb option, on by default; a store made "
     "with --no-wrist-rgb lacks it), or use a policy without the image branch (--policy sdp)"
 )
-
-
-def _flat(vectors: Tensor, scalars: Tensor) -> Tensor:
-    """(..., 3, 3), (..., 1) -> (..., 10): [position, x axis, y axis, finger]."""
-    return torch.cat([vectors.flatten(-2), scalars], dim=-1)
 
 
 def _seen_vectors(vec: Tensor, gripper_axes: str) -> Tensor:
@@ -89,29 +96,17 @@ def _seen_vectors(vec: Tensor, gripper_axes: str) -> Tensor:
     return torch.stack([vec[..., 0, :], approach], dim=-2)
 
 
-def _unflat(x: Tensor) -> tuple[Tensor, Tensor]:
-    return x[..., : 3 * _N_VEC].unflatten(-1, (_N_VEC, 3)), x[..., 3 * _N_VEC :]
-
-
-def _rotate(x: Tensor, r: Tensor) -> Tensor:
-    """Rotate the 3 vectors of a flat canonical chunk (b, h, 10) by r (b, 3, 3)."""
-    vec, sca = _unflat(x)
-    return _flat(torch.einsum("bij,bhkj->bhki", r.to(vec.dtype), vec), sca)
-
-
-def _as_f64(x: Any) -> Tensor:
-    return (x if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x))).to(torch.float64)
-
-
-class SphericalPolicy(Policy):
+class SphericalPolicy(InputPoints, Policy):
     """What e3flow and sdp share: input checks, the canonical frame, the encoder, the U-Net.
 
-    Subclasses set ``time_scale`` (the time embedding's input is ``time_scale * t``) and
-    implement the generative head in :meth:`compute_loss` / :meth:`predict_action`.
+    Subclasses set ``time_scale`` (the time embedding's input is ``time_scale * t``) and the
+    generative ``head``: a sampler with ``noise(a) -> (noisy, target, t)`` for training and
+    ``sample(fn, shape, ...)`` for inference (``FlowSampler`` or ``DiffusionSampler``).
     """
 
     config_class = SphericalPolicyConfig
     equivariance_group = "sim3"
+    head: FlowSampler | DiffusionSampler
     time_scale: ClassVar[float] = 1.0
 
     def __init__(self, config: SphericalPolicyConfig) -> None:
@@ -129,7 +124,7 @@ class SphericalPolicy(Policy):
             k=c.knn_k,
             heads=c.heads,
             n_rbf=c.n_rbf,
-            r_max=c.edge_r_max,
+            r_max=c.r_max,
             activation=c.activation,
             point_features=3 if self.observes_rgb else 0,
             # gripper x, y (or approach) axes, unless encoder_gripper_axes=False; gravity
@@ -155,8 +150,8 @@ class SphericalPolicy(Policy):
         self.time_mlp = nn.Sequential(nn.Linear(e, 4 * e), nn.Mish(), nn.Linear(4 * e, e))
         self.unet = SHConditionalUnet1d(
             c.lmax,
-            _N_VEC,
-            _N_VEC,
+            N_VEC,
+            N_VEC,
             c.unet_widths,
             cond_channels=c.cond_channels,
             cond_dim=e,
@@ -187,10 +182,7 @@ class SphericalPolicy(Policy):
         episode, as the dataset pads) and the observed proprio are canonicalised with them.
         """
         c = self.config
-        store = getattr(data, "store", data)
-        for k in ("point_cloud", "agent_pos", "action"):
-            if k not in store:
-                raise ValueError(f"policy {c.name!r} needs key {k!r}, which the dataset lacks")
+        store = fit_store(data, ("point_cloud", "agent_pos", "action"), c.name)
         n_steps = len(store["action"])
         ends = getattr(store, "episode_ends", None)
         if ends is None and isinstance(store, Mapping):
@@ -201,9 +193,7 @@ class SphericalPolicy(Policy):
                 f"fit_normalizer: episode_ends {ends.tolist()[:8]} must increase and end at the "
                 f"{n_steps} steps of 'action'"
             )
-        steps = np.arange(n_steps)
-        if n_steps > _FIT_MAX_FRAMES:  # evenly spaced subset bounds the cost
-            steps = np.linspace(0, n_steps - 1, _FIT_MAX_FRAMES).round().astype(np.int64)
+        steps = fit_steps(n_steps)
         episode = np.searchsorted(ends, steps, side="right")
         first = np.concatenate([[0], ends[:-1]])[episode]
         last = ends[episode] - 1
@@ -215,20 +205,12 @@ class SphericalPolicy(Policy):
         lengths = {k: len(store[k]) for k in ("point_cloud", "agent_pos", "action")}
         if len(set(lengths.values())) != 1:
             raise ValueError(f"fit_normalizer: the keys' numbers of steps differ: {lengths}")
-        pc = _as_f64(store["point_cloud"][steps])
-        agent = _as_f64(store["agent_pos"][...])
-        action = _as_f64(store["action"][...])
+        pc = as_float64(store["point_cloud"][steps])
+        agent = as_float64(store["agent_pos"])
+        action = as_float64(store["action"])
         for k, x, width in (("agent_pos", agent, 13), ("action", action, c.action_dim)):
-            if x.ndim != 2 or x.shape[-1] != width:
-                raise ValueError(
-                    f"policy {c.name!r} needs {k!r} of shape (steps, {width}); the dataset's "
-                    f"has shape {tuple(x.shape)}"
-                )
-        if pc.ndim != 3 or pc.shape[-1] < 3:
-            raise ValueError(
-                f"policy {c.name!r} needs 'point_cloud' of shape (steps, n, 3[+k]); the "
-                f"dataset's has shape {tuple(pc.shape)}"
-            )
+            check_fit_width(x, k, width, c.name)
+        check_fit_cloud(pc, c.name)
         check_finite(agent, "agent_pos")
         check_finite(action, "action")
         pc = self._subsample(pc[..., :3])
@@ -239,18 +221,10 @@ class SphericalPolicy(Policy):
         centre = agent[steps, :3]
         t_idx, o_idx = torch.from_numpy(act_idx), torch.from_numpy(obs_idx)
         flat = {
-            ACTION_KEY: _flat(*canonicalize(action[t_idx], ACTION_COMPONENTS, centre, scale)),
-            AGENT_KEY: _flat(*canonicalize(agent[o_idx], AGENT_POS_COMPONENTS, centre, scale)),
+            ACTION_KEY: flat_chunk(*canonicalize(action[t_idx], ACTION_COMPONENTS, centre, scale)),
+            AGENT_KEY: flat_chunk(*canonicalize(agent[o_idx], AGENT_POS_COMPONENTS, centre, scale)),
         }
-        self.normalizer.fit(flat)
-        stats = self.normalizer.get_stats()
-        for key, st in stats.items():  # room beyond the largest canonical position seen
-            i = 0
-            for kind, width in self.normalizer.layouts[key]:
-                if kind == "vector":
-                    st["scale"][i : i + width] *= c.position_margin
-                i += width
-        self.normalizer.set_stats(stats)
+        fit_canonical_normalizer(self.normalizer, flat, c.position_margin)
         self.ref_size.fill_(float(ref_size))  # last: a failed fit leaves the policy unfitted
 
     def make_dataset(self, store: Any, episodes: Any = None) -> Any:
@@ -316,14 +290,7 @@ class SphericalPolicy(Policy):
             g = self._get(obs, "gravity", b)
             if g.ndim != 3 or g.shape[-1] != 3:
                 raise ValueError(f"observation 'gravity' must be (b, t, 3); got {tuple(g.shape)}")
-            g = g[:, -1:].to(torch.float64)
-            norm = g.norm(dim=-1, keepdim=True)
-            if not torch.compiler.is_compiling() and bool((norm < 1e-6).any()):
-                raise ValueError(
-                    f"observation 'gravity' has a zero vector (norm {float(norm.min()):.3g}): "
-                    "it must be the direction of gravity"
-                )
-            out["gravity"] = g / norm  # (b, 1, 3) unit "down"
+            out["gravity"] = unit_gravity(g[:, -1:].to(torch.float64))  # (b, 1, 3) "down"
         if self.observes_rgb:
             rgb = self._get(obs, "point_rgb", b)
             if tuple(rgb.shape) != (*pc.shape[:3], 3):
@@ -346,17 +313,6 @@ class SphericalPolicy(Policy):
                 f"{self.config.name!r} samples at its first level (encoder_samples[0])"
             )
 
-    def _subsample(self, x: Tensor) -> Tensor:
-        """(..., n, d) -> (..., m, d) at evenly spaced indices when n > encoder_points."""
-        return evenly_spaced(x, self.config.encoder_points)
-
-    def _input_indices(self, b: int, n: int, device: torch.device) -> Tensor:
-        """Indices (b, m) of the latest cloud the encoder reads: ``encoder_points`` evenly
-        spaced ones (all when 0 or n <= encoder_points), or in training with
-        ``random_input_points`` a random subset of as many, drawn per sample."""
-        random = self.training and self.config.random_input_points
-        return subset_indices(b, n, self.config.encoder_points, random=random, device=device)
-
     # ---------------------------------------------------------------- conditioning
     def condition(
         self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None
@@ -376,8 +332,10 @@ class SphericalPolicy(Policy):
         scale = o["spread"] / self.ref_size.to(torch.float64)  # (b,) dimensionless
         # centre and scale in float64; coordinates stay float64 through FPS / kNN / edges
         points = (o["points"].to(torch.float64) - centre[:, None]) / scale[:, None, None]
-        vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centre, scale)
-        vec, sca = _unflat(self.normalizer.normalize(AGENT_KEY, _flat(vec, sca).to(dtype)))
+        prop = to_canonical(
+            agent, AGENT_POS_COMPONENTS, self.normalizer, AGENT_KEY, centre, scale, dtype
+        )
+        vec, sca = unflat_chunk(prop)
         gravity = [] if o["gravity"] is None else [o["gravity"].to(dtype)]
         seen = _seen_vectors(vec, c.gripper_axes)  # (b, t, 1 + axes, 3)
         axes = [seen[:, -1, 1:]] if c.encoder_gripper_axes else []
@@ -388,11 +346,10 @@ class SphericalPolicy(Policy):
         if self.observes_image:
             image = self.image_encoder(o["wrist"], generator=generator)  # (b, t, d)
             cond_sh = self.fem(cond_sh, image.flatten(1))  # type 0 only
-        frame = rotation_6d_to_matrix(torch.cat([vec[:, -1, 1], vec[:, -1, 2]], dim=-1))
         return {
             "centre": centre,
             "scale": scale,
-            "frame": frame,
+            "frame": latest_gripper_frame(vec),
             "cond_sh": self.cond_mix(cond_sh),
         }
 
@@ -401,9 +358,9 @@ class SphericalPolicy(Policy):
         (e3flow) or diffusion step (sdp), cond_sh (b, M, c) -> velocity / noise (b, h, 10).
         SO(3)-equivariant in (x's vectors, cond_sh)."""
         emb = self.time_mlp(self.time_embedding(t * self.time_scale).to(cond_sh.dtype))
-        vec, sca = _unflat(x)
+        vec, sca = unflat_chunk(x)
         y = self.unet(pack_sh(vec, sca, self.config.lmax), cond_sh, emb)  # (b, h, M, 3)
-        return _flat(y[..., 1:4, :].transpose(-1, -2), y[..., 0, :1])
+        return flat_chunk(y[..., 1:4, :].transpose(-1, -2), y[..., 0, :1])
 
     def network_output(self, obs: Mapping[str, Tensor], x: Tensor, t: Tensor) -> Tensor:
         """Observations (world) + noisy normalized canonical chunk (b, h, 10) -> the U-Net's
@@ -413,8 +370,10 @@ class SphericalPolicy(Policy):
     # ---------------------------------------------------------------- shared head plumbing
     def _canonical_action(self, a: Tensor, cnd: Mapping[str, Tensor]) -> Tensor:
         """World action (b, h, 10) -> normalized canonical action (b, h, 10)."""
-        vec, sca = canonicalize(a, ACTION_COMPONENTS, cnd["centre"], cnd["scale"])
-        return self.normalizer.normalize(ACTION_KEY, _flat(vec, sca).to(self.param_dtype))
+        return to_canonical(
+            a, ACTION_COMPONENTS, self.normalizer, ACTION_KEY, cnd["centre"], cnd["scale"],
+            self.param_dtype,
+        )  # fmt: skip
 
     def _loss_inputs(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """A training batch -> the normalized canonical chunks (b·K, h, 10) and their SH
@@ -427,16 +386,22 @@ class SphericalPolicy(Policy):
             return a, cnd["cond_sh"]
         return a.repeat(k, 1, 1), cnd["cond_sh"].repeat(k, 1, 1)
 
-    def _sample(
-        self,
-        obs: Mapping[str, Tensor],
-        generator: torch.Generator | None,
-        integrate: Callable[..., Tensor],
+    # ---------------------------------------------------------------- policy API
+    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        """MSE of the U-Net's output to the head's target (velocity or noise)."""
+        a, cond_sh = self._loss_inputs(batch)
+        noisy, target, t = self.head.noise(a)
+        loss = F.mse_loss(self.network(noisy, t, cond_sh), target)
+        return loss, {"loss": loss.detach()}
+
+    @torch.no_grad()
+    def predict_action(
+        self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None
     ) -> Tensor:
-        """Run ``integrate(fn, shape, generator=, device=, dtype=)`` in the gripper frame and
-        map the sample back to the world (float64 decanonicalisation). The wrist image gets
-        its centred crop in either mode: the random crop is a training augmentation, and the
-        chunk depends only on the observations and the generator."""
+        """Run the head's sampler in the gripper frame (``chunks.sample_in_frame``) and map
+        the sample back to the world (float64 decanonicalisation) -> (b, horizon, 10). The
+        wrist image gets its centred crop in either mode: the random crop is a training
+        augmentation, and the chunk depends only on the observations and the generator."""
         images = self.image_encoder
         was_training = images is not None and images.training
         if was_training:
@@ -446,19 +411,19 @@ class SphericalPolicy(Policy):
         finally:
             if was_training:
                 images.train()
-        q, cond_sh = cnd["frame"], cnd["cond_sh"]
-
-        def local(x_local: Tensor, t: Tensor) -> Tensor:  # the network, rotated around Q
-            return _rotate(self.network(_rotate(x_local, q), t, cond_sh), q.transpose(1, 2))
-
+        cond_sh = cnd["cond_sh"]
         shape = (cond_sh.shape[0], self.config.horizon, self.config.action_dim)
-        x_local = integrate(
-            local, shape, generator=generator, device=cond_sh.device, dtype=cond_sh.dtype
+        x = sample_in_frame(
+            self.head.sample,
+            lambda x, t: self.network(x, t, cond_sh),
+            cnd["frame"],
+            shape,
+            generator=generator,
+            device=cond_sh.device,
+            dtype=cond_sh.dtype,
         )
-        x = self.normalizer.unnormalize(ACTION_KEY, _rotate(x_local, q))
-        vec, sca = _unflat(x)
-        world = decanonicalize(
-            vec, sca, ACTION_COMPONENTS, self.config.action_dim, cnd["centre"], cnd["scale"]
+        world = from_canonical(
+            x, self.normalizer, ACTION_KEY, cnd["centre"], cnd["scale"], self.config.action_dim
         )
         pc = obs.get("obs/point_cloud", obs.get("point_cloud"))  # checked by condition()
         return world.to(torch.promote_types(cond_sh.dtype, pc.dtype))
@@ -473,19 +438,7 @@ class E3FlowPolicy(SphericalPolicy):
 
     def __init__(self, config: E3FlowConfig) -> None:
         super().__init__(config)
-        self.flow = FlowSampler(config.flow)
-
-    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        a, cond_sh = self._loss_inputs(batch)
-        x_tau, target, tau = self.flow.noise(a)
-        loss = F.mse_loss(self.network(x_tau, tau, cond_sh), target)
-        return loss, {"loss": loss.detach()}
-
-    @torch.no_grad()
-    def predict_action(
-        self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None
-    ) -> Tensor:
-        return self._sample(obs, generator, self.flow.sample)
+        self.head = FlowSampler(config.flow)
 
 
 class SDPPolicy(SphericalPolicy):
@@ -495,19 +448,7 @@ class SDPPolicy(SphericalPolicy):
 
     def __init__(self, config: SDPConfig) -> None:
         super().__init__(config)
-        self.sampler = DiffusionSampler(config.scheduler)
-
-    def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        a, cond_sh = self._loss_inputs(batch)
-        noisy, target, t = self.sampler.noise(a)
-        loss = F.mse_loss(self.network(noisy, t, cond_sh), target)
-        return loss, {"loss": loss.detach()}
-
-    @torch.no_grad()
-    def predict_action(
-        self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None
-    ) -> Tensor:
-        return self._sample(obs, generator, self.sampler.sample)
+        self.head = DiffusionSampler(config.scheduler)
 
 
 register_policy("e3flow")(E3FlowConfig, E3FlowPolicy)

@@ -38,14 +38,10 @@ from torch import Tensor
 
 from ...envs import COLORS
 from ...geometry import rotation_6d_to_matrix
-from ...nn import (
-    evenly_spaced,
-    farthest_point_sampling,
-    gather_points,
-    subset_indices,
-)
+from ...nn import farthest_point_sampling, gather_points
 from ..base import Policy, register_policy
-from ..components.inputs import check_finite, check_point_cloud
+from ..components.fitting import InputPoints, as_float64, check_fit_cloud, fit_steps, fit_store
+from ..components.inputs import check_finite, check_point_cloud, unit_gravity
 from ..components.language import build_language
 from ..keyframe_controller import KeyframeController
 from .colour_swaps import ColourSwaps, closed_vocabulary
@@ -56,10 +52,8 @@ from .fields import RotationField, TranslationField, lattice
 
 __all__ = ["EquActPolicy"]
 
-_FIT_MAX_FRAMES = 4096
 
-
-class EquActPolicy(Policy):
+class EquActPolicy(InputPoints, Policy):
     """See the module docstring; ``predict_action(obs) -> (b, 1, 10)`` world frame (the
     generator is not used: the argmax is deterministic)."""
 
@@ -138,24 +132,13 @@ class EquActPolicy(Policy):
         from equimanip.data.dataset import instruction_vocabulary
 
         c = self.config
-        store = getattr(data, "store", data)
-        for k in c.obs_keys:
-            if k not in store:
-                raise ValueError(f"policy {c.name!r} needs key {k!r}, which the dataset lacks")
+        store = fit_store(data, c.obs_keys, c.name)
         pc = store["point_cloud"]
-        n_frames = len(pc)
-        steps = np.arange(n_frames)
-        if n_frames > _FIT_MAX_FRAMES:  # evenly spaced subset bounds the cost
-            steps = np.linspace(0, n_frames - 1, _FIT_MAX_FRAMES).round().astype(np.int64)
-        pc = torch.as_tensor(np.asarray(pc[steps]))
-        if pc.ndim != 3 or pc.shape[-1] < 3:
-            raise ValueError(
-                f"policy {c.name!r} needs 'point_cloud' of shape (steps, n, 3); the dataset's "
-                f"has shape {tuple(pc.shape)}"
-            )
+        pc = as_float64(pc[fit_steps(len(pc))])
+        check_fit_cloud(pc, c.name)
         if pc.shape[1] < c.n_points:
             raise ValueError(self._too_few(pc.shape[1], "the dataset's 'point_cloud'"))
-        pc = self._subsample(pc[..., :3].to(torch.float64))
+        pc = self._subsample(pc[..., :3])
         _, spread = check_point_cloud(pc, 0, name="point_cloud")
         vocabulary = getattr(data, "vocabulary", None)
         if vocabulary is None:
@@ -230,7 +213,7 @@ class EquActPolicy(Policy):
             )
         if pc.shape[1] < c.n_points:
             raise ValueError(self._too_few(pc.shape[1], "observation 'point_cloud'"))
-        idx = self._input_indices(pc)
+        idx = self._input_indices(b, pc.shape[1], pc.device)
         pc = gather_points(pc[..., :3], idx)
         agent = self._get(obs, "agent_pos", b, 13)
         centroid, spread = check_point_cloud(pc, 0, name="point_cloud")  # float64
@@ -243,14 +226,7 @@ class EquActPolicy(Policy):
             "rgb": None,
         }
         if self.observes_gravity:
-            g = self._get(obs, "gravity", b, 3).to(torch.float64)
-            norm = g.norm(dim=-1, keepdim=True)
-            if not torch.compiler.is_compiling() and bool((norm < 1e-6).any()):
-                raise ValueError(
-                    f"observation 'gravity' has a zero vector (norm {float(norm.min()):.3g}): "
-                    "it must be the direction of gravity"
-                )
-            out["gravity"] = g / norm
+            out["gravity"] = unit_gravity(self._get(obs, "gravity", b, 3).to(torch.float64))
         if self.observes_rgb:
             rgb = self._get(obs, "point_rgb", b, 3)
             n = obs.get("obs/point_cloud", obs.get("point_cloud")).shape[2]
@@ -284,19 +260,6 @@ class EquActPolicy(Policy):
             f"{c.name!r} samples for its first level (collect with more points, or set "
             "n_points lower)"
         )
-
-    def _subsample(self, x: Tensor) -> Tensor:
-        """(b, n, d) -> (b, m, d) at evenly spaced indices when n > input_points (fitting and
-        the scene scale: deterministic, as at evaluation)."""
-        return evenly_spaced(x, self.config.input_points)
-
-    def _input_indices(self, pc: Tensor) -> Tensor:
-        """Indices (b, m) of the cloud (b, n, d) the network reads: ``input_points`` evenly
-        spaced ones (all when 0 or n <= input_points), or in training with
-        ``random_input_points`` a random subset of as many, drawn per sample."""
-        c, (b, n) = self.config, pc.shape[:2]
-        random = self.training and c.random_input_points
-        return subset_indices(b, n, c.input_points, random=random, device=pc.device)
 
     def _check_fitted(self) -> None:
         if torch.compiler.is_compiling():

@@ -25,24 +25,21 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ...geometry import rotation_6d_to_matrix
-from ...nn import VNInvariant, evenly_spaced
+from ...nn import VNInvariant
 from ..base import Policy, register_policy
-from ..components import DiffusionSampler, SinusoidalEmbedding
+from ..components import DiffusionSampler, SinusoidalEmbedding, chunks, fitting
 from ..components.canon import (
     ACTION_COMPONENTS,
     AGENT_POS_COMPONENTS,
     canonicalize,
-    decanonicalize,
     normalizer_layout,
     vectors_of_kind,
 )
-from ..components.inputs import check_finite, check_point_cloud
+from ..components.inputs import check_finite, check_point_cloud, unit_gravity
 from .config import EquiBotConfig
 from .encoder import SIM3Encoder
 from .unet import VecConditionalUnet1d
@@ -55,18 +52,9 @@ _N_AGENT_VEC = sum(c.is_vector for c in AGENT_POS_COMPONENTS)  # 3
 _N_AGENT_SCA = len(AGENT_POS_COMPONENTS) - _N_AGENT_VEC  # 1
 _N_ACT_VEC = sum(c.is_vector for c in ACTION_COMPONENTS)  # 3
 _N_ACT_SCA = len(ACTION_COMPONENTS) - _N_ACT_VEC  # 1
-_FIT_MAX_FRAMES = 4096
 
 
-def _flat(vectors: Tensor, scalars: Tensor) -> Tensor:
-    return torch.cat([vectors.flatten(-2), scalars], dim=-1)
-
-
-def _unflat(x: Tensor, n_vec: int) -> tuple[Tensor, Tensor]:
-    return x[..., : 3 * n_vec].unflatten(-1, (n_vec, 3)), x[..., 3 * n_vec :]
-
-
-class EquiBotPolicy(Policy):
+class EquiBotPolicy(fitting.InputPoints, Policy):
     """See the module docstring; ``predict_action`` returns (b, horizon, 10), world frame."""
 
     config_class = EquiBotConfig
@@ -131,26 +119,13 @@ class EquiBotPolicy(Policy):
         flattened). Each frame is canonicalised with its own cloud's centroid and scale; the
         positions' isotropic scale is then widened by ``config.position_margin``.
         """
-        store = getattr(data, "store", data)
-        arrays = {}
-        for k in ("point_cloud", "agent_pos", "action"):
-            if k not in store:
-                raise ValueError(f"policy 'equibot' needs key {k!r}, which the dataset lacks")
-            x = store[k]
-            x = x if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x[...]))
-            arrays[k] = x.to(torch.float64)
+        keys = ("point_cloud", "agent_pos", "action")
+        store = fitting.fit_store(data, keys, "equibot")
+        arrays = {k: fitting.as_float64(store[k]) for k in keys}
         for k, width in (("agent_pos", 13), ("action", self.config.action_dim)):
-            if arrays[k].ndim < 2 or arrays[k].shape[-1] != width:
-                raise ValueError(
-                    f"policy 'equibot' needs {k!r} of width {width} (frames, {width}); the "
-                    f"dataset's has shape {tuple(arrays[k].shape)}"
-                )
+            fitting.check_fit_width(arrays[k], k, width, "equibot", leading=True)
         pc = arrays["point_cloud"]
-        if pc.ndim < 3 or pc.shape[-1] < 3:
-            raise ValueError(
-                f"policy 'equibot' needs 'point_cloud' of shape (frames, n, 3[+k]); the "
-                f"dataset's has shape {tuple(pc.shape)}"
-            )
+        fitting.check_fit_cloud(pc, "equibot", leading=True)
         pc = self._subsample(pc.reshape(-1, *pc.shape[-2:])[..., :3])
         agent = arrays["agent_pos"].reshape(-1, 13)
         action = arrays["action"].reshape(-1, 10)
@@ -160,25 +135,20 @@ class EquiBotPolicy(Policy):
                 f"number of frames; got {pc.shape[0]}, {agent.shape[0]}, "
                 f"{action.shape[0]}"
             )
-        if pc.shape[0] > _FIT_MAX_FRAMES:  # evenly spaced subset bounds the cost
-            sel = torch.linspace(0, pc.shape[0] - 1, _FIT_MAX_FRAMES).round().long()
-            pc, agent, action = pc[sel], agent[sel], action[sel]
+        sel = torch.from_numpy(fitting.fit_steps(pc.shape[0], float32_grid=True))
+        pc, agent, action = pc[sel], agent[sel], action[sel]
         self.encoder.fit_reference(pc)
         centroid, spread = check_point_cloud(pc, self.config.knn_k)
         scale = self.encoder.scale_of(spread)
         flat = {
-            AGENT_KEY: _flat(*canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)),
-            ACTION_KEY: _flat(*canonicalize(action, ACTION_COMPONENTS, centroid, scale)),
+            AGENT_KEY: chunks.flat_chunk(
+                *canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)
+            ),
+            ACTION_KEY: chunks.flat_chunk(
+                *canonicalize(action, ACTION_COMPONENTS, centroid, scale)
+            ),
         }
-        self.normalizer.fit(flat)
-        stats = self.normalizer.get_stats()
-        for key, st in stats.items():
-            i = 0
-            for kind, width in self.normalizer.layouts[key]:
-                if kind == "vector":
-                    st["scale"][i : i + width] *= self.config.position_margin
-                i += width
-        self.normalizer.set_stats(stats)
+        fitting.fit_canonical_normalizer(self.normalizer, flat, self.config.position_margin)
 
     # ---------------------------------------------------------------- conditioning
     def _obs(
@@ -241,14 +211,7 @@ class EquiBotPolicy(Policy):
         if g.ndim != 3 or g.shape[-1] != 3:
             raise ValueError(f"observation 'gravity' must be (b, t, 3); got {tuple(g.shape)}")
         check_finite(g, "gravity")
-        g = g[:, -1:].to(dtype)
-        norm = g.norm(dim=-1, keepdim=True)
-        if not torch.compiler.is_compiling() and bool((norm < 1e-6).any()):
-            raise ValueError(
-                f"observation 'gravity' has a zero vector (norm {float(norm.min()):.3g}): "
-                "it must be the direction of gravity"
-            )
-        return g / norm
+        return unit_gravity(g[:, -1:].to(dtype))
 
     def condition(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Observations (world frame) -> centroid (b, 3), scale (b,), frame Q (b, 3, 3) and the
@@ -273,38 +236,33 @@ class EquiBotPolicy(Policy):
         enc = self.encoder(frames.reshape(b * f, n, 3), **inputs)
         centroid = enc.centroid.reshape(b, f, 3)[:, -1]  # the latest frame canonicalises
         scale = enc.scale.reshape(b, f)[:, -1]
-        vec, sca = canonicalize(agent, AGENT_POS_COMPONENTS, centroid, scale)  # float64
-        dtype = self.encoder.edge.weight.dtype
-        flat = _flat(vec, sca).to(dtype)
-        vec, sca = _unflat(self.normalizer.normalize(AGENT_KEY, flat), _N_AGENT_VEC)
+        dtype = self.encoder.edge.weight.dtype  # canonicalised in float64, then cast
+        prop = chunks.to_canonical(
+            agent, AGENT_POS_COMPONENTS, self.normalizer, AGENT_KEY, centroid, scale, dtype
+        )
+        vec, sca = chunks.unflat_chunk(prop, _N_AGENT_VEC)
         vectors = [enc.equivariant.reshape(b, -1, 3), vec.reshape(b, -1, 3)]
         cond_vec = torch.cat(vectors + ([gravity] if gravity is not None else []), dim=1)
         cond = torch.cat(
             [enc.invariant.reshape(b, -1), sca.reshape(b, -1), self.cond_readout(cond_vec)], dim=-1
         )
-        # latest gripper axes x, y -> a rotation (Gram-Schmidt; rotates with the scene)
-        frame = rotation_6d_to_matrix(torch.cat([vec[:, -1, 1], vec[:, -1, 2]], dim=-1))
         return {
             "centroid": centroid,
             "scale": scale,
-            "frame": frame,
+            "frame": chunks.latest_gripper_frame(vec),
             "cond": cond,
             "cond_vec": cond_vec,
         }
 
-    def _subsample(self, x: Tensor) -> Tensor:
-        """(..., n, 3) -> (..., m, 3) at evenly spaced indices when n > encoder_points."""
-        return evenly_spaced(x, self.config.encoder_points)
-
     def denoise(self, x: Tensor, timesteps: Tensor, cond: Tensor, cond_vec: Tensor) -> Tensor:
         """Noise prediction in the canonical frame: x (b, h, 10) normalized canonical action,
         timesteps (b,) -> (b, h, 10). SO(3)-equivariant in (x's vectors, cond_vec)."""
-        vec, sca = _unflat(x, _N_ACT_VEC)  # (b, h, 3, 3), (b, h, 1)
+        vec, sca = chunks.unflat_chunk(x, _N_ACT_VEC)  # (b, h, 3, 3), (b, h, 1)
         emb = self.step_mlp(self.step_embedding(timesteps).to(cond.dtype))
         v, s = self.unet(
             vec.permute(0, 2, 3, 1), sca.transpose(1, 2), torch.cat([emb, cond], dim=-1), cond_vec
         )
-        return _flat(v.permute(0, 3, 1, 2), s.transpose(1, 2))
+        return chunks.flat_chunk(v.permute(0, 3, 1, 2), s.transpose(1, 2))
 
     def predict_noise(self, obs: Mapping[str, Tensor], x: Tensor, timesteps: Tensor) -> Tensor:
         """Observations (world) + noisy normalized canonical action (b, h, 10) -> noise."""
@@ -326,35 +284,30 @@ class EquiBotPolicy(Policy):
         self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None
     ) -> Tensor:
         cnd = self.condition(obs)
-        q = cnd["frame"]  # (b, 3, 3)
         cond, cond_vec = cnd["cond"], cnd["cond_vec"]
-        b = cond.shape[0]
-
-        def rotate(x: Tensor, r: Tensor) -> Tensor:  # vectors of (b, h, 10) by r (b, 3, 3)
-            vec, sca = _unflat(x, _N_ACT_VEC)
-            return _flat(torch.einsum("bij,bhkj->bhki", r, vec), sca)
-
-        def denoise_local(x_local: Tensor, t: Tensor) -> Tensor:
-            eps = self.denoise(rotate(x_local, q), t, cond, cond_vec)
-            return rotate(eps, q.transpose(1, 2))
-
-        shape = (b, self.config.horizon, self.config.action_dim)
-        x_local = self.sampler.sample(
-            denoise_local, shape, generator=generator, device=cond.device, dtype=cond.dtype
+        shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
+        x0 = chunks.sample_in_frame(  # in the gripper frame, rotated back
+            self.sampler.sample,
+            lambda x, t: self.denoise(x, t, cond, cond_vec),
+            cnd["frame"],
+            shape,
+            generator=generator,
+            device=cond.device,
+            dtype=cond.dtype,
         )
-        x0 = self.normalizer.unnormalize(ACTION_KEY, rotate(x_local, q))
-        vec, sca = _unflat(x0, _N_ACT_VEC)
-        world = decanonicalize(  # float64: the centroid is added back exactly
-            vec, sca, ACTION_COMPONENTS, self.config.action_dim, cnd["centroid"], cnd["scale"]
+        world = chunks.from_canonical(  # float64: the centroid is added back exactly
+            x0, self.normalizer, ACTION_KEY, cnd["centroid"], cnd["scale"], self.config.action_dim
         )
         return world.to(torch.promote_types(cond.dtype, self._point_cloud(obs).dtype))
 
     # ---------------------------------------------------------------- helpers
     def _canonical_action(self, a: Tensor, cnd: Mapping[str, Tensor]) -> Tensor:
         """World action (b, h, 10) -> normalized canonical action (b, h, 10)."""
-        vec, sca = canonicalize(a, ACTION_COMPONENTS, cnd["centroid"], cnd["scale"])
-        flat = _flat(vec, sca).to(self.encoder.edge.weight.dtype)
-        return self.normalizer.normalize(ACTION_KEY, flat)
+        dtype = self.encoder.edge.weight.dtype
+        centroid, scale = cnd["centroid"], cnd["scale"]
+        return chunks.to_canonical(
+            a, ACTION_COMPONENTS, self.normalizer, ACTION_KEY, centroid, scale, dtype
+        )
 
     @staticmethod
     def _point_cloud(obs: Mapping[str, Tensor]) -> Tensor:
