@@ -146,16 +146,17 @@ class Args:
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps={self.max_steps} must be >= 1 (or unset: the task's)")
         self.policy_names = _parse_list("policies", self.policies, tuple(RECIPES))
-        from equimanip.commands.train import PRESETS
         from equimanip.envs import SETTINGS, TASKS
+        from equimanip.policies import preset_names
 
         self.setting_names = _parse_list("settings", self.settings, SETTINGS)
         if self.gif_setting not in SETTINGS:
             raise ValueError(f"gif_setting={self.gif_setting!r} must be one of {SETTINGS}")
         if self.task not in TASKS:
             raise ValueError(f"task={self.task!r} must be one of {sorted(TASKS)}")
-        if self.preset not in PRESETS:
-            raise ValueError(f"preset={self.preset!r} must be one of {PRESETS}")
+        presets = sorted(set.intersection(*(set(preset_names(p)) for p in self.policy_names)))
+        if self.preset not in presets:
+            raise ValueError(f"preset={self.preset!r} must be one of {presets}")
         if self.out.exists() and not self.out.is_dir():
             raise ValueError(f"out={str(self.out)!r} is a file, not a directory")
 

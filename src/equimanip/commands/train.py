@@ -33,14 +33,14 @@ from equimanip.policies import (
     config_from_dict,
     config_to_dict,
     make_policy,
+    preset_names,
+    setting_name,
 )
 from equimanip.train import TrainConfig, ensure_unlocked, list_checkpoints, parse_override, train
 
 from ._common import note
 
 __all__ = ["Args", "build_policy_config", "main"]
-
-PRESETS = ("default", "cpu", "tiny")
 
 # Each option's help (tyro shows it under the option). The options marked TrainConfig are its
 # fields: their types, defaults and range checks are TrainConfig's, not copies of them here.
@@ -61,7 +61,8 @@ _OPTIONS: tuple[tuple[str, Any, Any, str], ...] = (
      "a wall-clock budget in minutes, the time already spent on resume included"),
     ("batch_size", _FROM_CONFIG, None, "samples per step, over all processes"),
     ("preset", str, "default",
-     "policy sizes: default (the paper's), cpu (the small CPU preset), tiny (test sizes)"),
+     "policy sizes: default (the field defaults, the paper's), paper (where it differs), cpu "
+     "(the small CPU preset), tiny (test sizes); each family's list: its config's presets"),
     ("set", tyro.conf.UseAppendAction[tuple[tuple[str, ...], ...]], (),
      "policy-config overrides key=value (JSON values; nested fields with dots, e.g. "
      "unet.down_dims=[64,128,256]); every --set adds to the list: --set a=1 --set b=2, or\n"
@@ -112,8 +113,9 @@ def _fields() -> list[tuple[str, Any, Any]]:
 
 def _post_init(self) -> None:
     self.data, self.out = Path(self.data), Path(self.out)
-    if self.preset not in PRESETS:
-        raise ValueError(f"preset={self.preset!r} must be one of {PRESETS}")
+    presets = preset_names(self.policy)  # an unknown policy is named here
+    if self.preset not in presets:
+        raise ValueError(f"preset={self.preset!r} must be one of {presets} ({self.policy!r})")
     # flat: the command line gives one tuple per --set, callers may pass strings
     self.set = tuple(v for item in self.set for v in ((item,) if isinstance(item, str) else item))
     for item in self.set:
@@ -166,17 +168,12 @@ def build_policy_config(
 ) -> PolicyConfig:
     """The config of policy ``name`` at ``preset`` with ``key=value`` overrides applied."""
     cls = config_class(name)
-    if preset == "default":
-        base = cls()
-    elif hasattr(cls, preset):
-        base = getattr(cls, preset)()
-    else:
-        raise ValueError(f"policy {name!r} has no preset {preset!r}")
-    doc = config_to_dict(base)
+    doc = config_to_dict(cls.preset(preset))  # an unknown preset is named with the valid ones
     for item in overrides:
         key, _, value = item.partition("=")
+        key = setting_name(cls, key.strip())  # an old field name: warned, then the new one
         node = doc
-        *parents, leaf = key.strip().split(".")
+        *parents, leaf = key.split(".")
         for p in parents:
             if not isinstance(node.get(p), dict):
                 raise ValueError(f"set: {key!r}: {p!r} is not a nested config of {name!r}")
