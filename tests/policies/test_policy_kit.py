@@ -29,7 +29,7 @@ from equimanip.policies.components.fitting import (
     fit_steps,
     fit_store,
 )
-from equimanip.policies.components.inputs import unit_gravity
+from equimanip.policies.components.inputs import observation, unit_gravity
 from equimanip.policies.components.rollout import frame_tensors, predict_in_eval_mode
 
 
@@ -161,3 +161,28 @@ def test_frame_tensors_and_eval_mode_prediction():
         frame_tensors({"a": 1.0}, ("z",), stub, "Who")
     assert torch.equal(predict_in_eval_mode(stub, frame, None), 2 * frame["a"])
     assert stub.training  # restored
+
+
+def test_observation_checks_name_the_key():
+    x = torch.zeros(2, 1, 5, 3)
+    obs = {"obs/point_cloud": x, "img": torch.zeros(2, 1, 4, 4, 3, dtype=torch.uint8)}
+    assert observation(obs, "point_cloud", "p", n_steps=1, b=2, width=3) is x
+    with pytest.raises(ValueError, match=r"policy 'p' needs observation key 'gravity'.*\(hint\)"):
+        observation(obs, "gravity", "p", n_steps=1, hint=" (hint)")
+    with pytest.raises(ValueError, match="one observation step"):
+        observation({"point_cloud": x.expand(2, 2, 5, 3)}, "point_cloud", "p", n_steps=1)
+    with pytest.raises(ValueError, match=r"n_obs_steps=2, \.\.\.\); got shape \(2, 1, 5, 3\)"):
+        observation(obs, "point_cloud", "p", n_steps=2)
+    with pytest.raises(ValueError, match=r"\(b=3, n_obs_steps=1"):
+        observation(obs, "point_cloud", "p", n_steps=1, b=3)
+    with pytest.raises(ValueError, match="last dimension 6"):
+        observation(obs, "point_cloud", "p", n_steps=1, width=6)
+    with pytest.raises(ValueError, match="'img' must be float"):
+        observation(obs, "img", "p", n_steps=1)
+    assert observation(obs, "img", "p", n_steps=1, integer_ok=True).dtype == torch.uint8
+    with pytest.raises(ValueError, match="must be a torch.Tensor"):
+        observation({"a": np.zeros((2, 1, 3))}, "a", "p", n_steps=1)
+    nan = torch.full((2, 1, 3), float("nan"))
+    with pytest.raises(ValueError, match="NaN in batch key 'a'"):
+        observation({"a": nan}, "a", "p", n_steps=1)
+    assert observation({"a": nan}, "a", "p", n_steps=1, finite=False) is nan

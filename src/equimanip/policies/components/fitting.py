@@ -1,4 +1,4 @@
-"""The ``fit_normalizer`` scaffold of the point-cloud families, and which input points they read.
+"""The ``fit_normalizer`` scaffold of the point-cloud families.
 
 A family's ``fit_normalizer(data)`` reads its statistics from a bounded, evenly spaced subset
 of the training frames; the steps every family shares are here:
@@ -10,9 +10,6 @@ of the training frames; the steps every family shares are here:
   tensors, their shapes checked naming the policy and the key;
 - :func:`fit_canonical_normalizer`: fit the canonical statistics, then widen the positions'
   isotropic scales by the config's ``position_margin``.
-
-:class:`InputPoints` is the mixin that chooses which points of an observed cloud a network
-reads (evenly spaced, or a random subset per sample in training).
 """
 
 from __future__ import annotations
@@ -23,11 +20,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ...nn import evenly_spaced, subset_indices
-
 __all__ = [
     "FIT_MAX_FRAMES",
-    "InputPoints",
     "as_float64",
     "check_fit_cloud",
     "check_fit_width",
@@ -102,31 +96,3 @@ def fit_canonical_normalizer(normalizer: Any, flat: dict[str, Tensor], margin: f
                 st["scale"][i : i + width] *= margin
             i += width
     normalizer.set_stats(stats)
-
-
-class InputPoints:
-    """Mixin for a policy: which points of an observed cloud its network reads.
-
-    ``config.input_points`` is the count m (0: all points); ``config.random_input_points``
-    (when the config has it) draws a random subset per sample in training instead of evenly
-    spaced indices.
-    """
-
-    config: Any
-    training: bool
-
-    @property
-    def n_input_points(self) -> int:
-        return self.config.input_points
-
-    def _subsample(self, x: Tensor) -> Tensor:
-        """(..., n, d) -> (..., m, d) at evenly spaced indices when n > m (deterministic: for
-        fitting and the scene's scale, as at evaluation)."""
-        return evenly_spaced(x, self.n_input_points)
-
-    def _input_indices(self, b: int, n: int, device: torch.device) -> Tensor:
-        """Indices (b, m) of a cloud (b, n, d) the network reads: m evenly spaced ones (all
-        when m is 0 or n <= m), or in training with ``random_input_points`` a random subset
-        of as many, drawn per sample."""
-        random = self.training and getattr(self.config, "random_input_points", False)
-        return subset_indices(b, n, self.n_input_points, random=random, device=device)

@@ -1,5 +1,7 @@
-"""Input checks every family shares: finite tensors, a point cloud's centroid and spread, and
-the unit direction of gravity.
+"""Input checks every family shares: an observation tensor of the right shape, finite tensors,
+a point cloud's centroid and spread, and the unit direction of gravity; and
+:class:`PointCloudInputs`, the mixin that says which points of an observed cloud a network
+reads and which optional keys (gravity, point colours) a policy observes.
 
 They name the offending batch key and value (a NaN, an empty or degenerate cloud) before any
 layer sees it. The centroid and spread are computed in float64, so world coordinates far from
@@ -8,10 +10,21 @@ the origin keep their precision (the networks see the cloud only after centring)
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import torch
 from torch import Tensor
 
-__all__ = ["check_finite", "check_point_cloud", "unit_gravity"]
+from ...nn import evenly_spaced, subset_indices
+
+__all__ = [
+    "PointCloudInputs",
+    "check_finite",
+    "check_point_cloud",
+    "observation",
+    "unit_gravity",
+]
 
 # A cloud is degenerate when its mean distance to its centroid is at most the rounding noise of
 # its own coordinates (this many units in the last place of the largest coordinate, in the dtype
@@ -86,3 +99,80 @@ def unit_gravity(g: Tensor) -> Tensor:
             "it must be the direction of gravity"
         )
     return g / norm
+
+
+def observation(
+    obs: Mapping[str, Any],
+    key: str,
+    policy_name: str,
+    *,
+    n_steps: int,
+    b: int | None = None,
+    width: int | None = None,
+    hint: str = "",
+    integer_ok: bool = False,
+    finite: bool = True,
+) -> Tensor:
+    """The observation ``obs["obs/<key>"]`` (or ``obs[key]``), checked: a tensor
+    (b, n_steps, ...) (``b`` when given), last dimension ``width`` when given, floating point
+    unless ``integer_ok``, finite when ``finite`` (and floating). ValueError names the key;
+    a missing key also names the policy and appends ``hint``."""
+    x = obs.get(f"obs/{key}", obs.get(key))
+    if x is None:
+        raise ValueError(
+            f"policy {policy_name!r} needs observation key {key!r}; got {sorted(obs)}{hint}"
+        )
+    if not isinstance(x, Tensor):
+        raise ValueError(f"observation {key!r} must be a torch.Tensor, got {type(x).__name__}")
+    if x.ndim < 3 or x.shape[1] != n_steps or (b is not None and x.shape[0] != b):
+        one = " (one observation step)" if n_steps == 1 else ""
+        raise ValueError(
+            f"observation {key!r} must be (b{'' if b is None else f'={b}'}, n_obs_steps="
+            f"{n_steps}, ...){one}; got shape {tuple(x.shape)}"
+        )
+    if width is not None and x.shape[-1] != width:
+        raise ValueError(
+            f"observation {key!r} must have last dimension {width}; got {tuple(x.shape)}"
+        )
+    if not integer_ok and not x.is_floating_point():
+        raise ValueError(f"observation {key!r} must be float; got dtype {x.dtype}")
+    if finite and x.is_floating_point():
+        check_finite(x, key)
+    return x
+
+
+class PointCloudInputs:
+    """Mixin for a point-cloud policy: which points of an observed cloud its network reads,
+    and whether it observes ``gravity`` and ``point_rgb`` (its ``config.obs_keys``).
+
+    ``config.input_points`` is the count m (0: all points); ``config.random_input_points``
+    (when the config has it) draws a random subset per sample in training instead of evenly
+    spaced indices.
+    """
+
+    config: Any
+    training: bool
+
+    @property
+    def observes_gravity(self) -> bool:
+        return "gravity" in self.config.obs_keys
+
+    @property
+    def observes_rgb(self) -> bool:
+        return "point_rgb" in self.config.obs_keys
+
+    @property
+    def n_input_points(self) -> int:
+        return self.config.input_points
+
+    def _subsample(self, x: Tensor) -> Tensor:
+        """(..., n, d) -> (..., m, d) at evenly spaced indices when n > m (deterministic: for
+        fitting and the scene's scale, as at evaluation)."""
+        return evenly_spaced(x, self.n_input_points)
+
+    def _input_indices(self, b: int, n: int, device: torch.device) -> Tensor:
+        """Indices (b, m) of a cloud (b, n, d) the network reads: m evenly spaced ones (all
+        when m is 0 or n <= m), or in training with ``random_input_points`` a random subset
+        of as many, drawn per sample."""
+        random = self.training and getattr(self.config, "random_input_points", False)
+        return subset_indices(b, n, self.n_input_points, random=random, device=device)

@@ -63,7 +63,6 @@ from ..components.chunks import (
     unflat_chunk,
 )
 from ..components.fitting import (
-    InputPoints,
     as_float64,
     check_fit_cloud,
     check_fit_width,
@@ -71,7 +70,13 @@ from ..components.fitting import (
     fit_steps,
     fit_store,
 )
-from ..components.inputs import check_finite, check_point_cloud, unit_gravity
+from ..components.inputs import (
+    PointCloudInputs,
+    check_finite,
+    check_point_cloud,
+    observation,
+    unit_gravity,
+)
 from .config import GRIPPER_AXES, E3FlowConfig, SDPConfig, SphericalPolicyConfig
 from .encoder import SHPointEncoder, pack_sh
 from .unet import SHConditionalUnet1d
@@ -96,7 +101,7 @@ def _seen_vectors(vec: Tensor, gripper_axes: str) -> Tensor:
     return torch.stack([vec[..., 0, :], approach], dim=-2)
 
 
-class SphericalPolicy(InputPoints, Policy):
+class SphericalPolicy(PointCloudInputs, Policy):
     """What e3flow and sdp share: input checks, the canonical frame, the encoder, the U-Net.
 
     Subclasses set ``time_scale`` (the time embedding's input is ``time_scale * t``) and the
@@ -112,8 +117,6 @@ class SphericalPolicy(InputPoints, Policy):
     def __init__(self, config: SphericalPolicyConfig) -> None:
         super().__init__(config)
         c = config
-        self.observes_gravity = "gravity" in c.obs_keys
-        self.observes_rgb = "point_rgb" in c.obs_keys
         self.observes_image = "wrist_rgb" in c.obs_keys
         n_axes = GRIPPER_AXES[c.gripper_axes]
         self.encoder = SHPointEncoder(
@@ -239,25 +242,12 @@ class SphericalPolicy(InputPoints, Policy):
 
     # ---------------------------------------------------------------- input checks
     def _get(self, obs: Mapping[str, Tensor], key: str, b: int | None) -> Tensor:
-        c = self.config
-        x = obs.get(f"obs/{key}", obs.get(key))
-        if x is None:
-            hint = f" ({WRIST_HINT})" if key == "wrist_rgb" else ""
-            raise ValueError(
-                f"policy {c.name!r} needs observation key {key!r}; got {sorted(obs)}{hint}"
-            )
-        if not isinstance(x, Tensor):
-            raise ValueError(f"observation {key!r} must be a torch.Tensor, got {type(x).__name__}")
-        if x.ndim < 3 or x.shape[1] != c.n_obs_steps or (b is not None and x.shape[0] != b):
-            raise ValueError(
-                f"observation {key!r} must be (b{'' if b is None else f'={b}'}, n_obs_steps="
-                f"{c.n_obs_steps}, ...); got shape {tuple(x.shape)}"
-            )
-        if key != "wrist_rgb" and not x.is_floating_point():
-            raise ValueError(f"observation {key!r} must be float; got dtype {x.dtype}")
-        if x.is_floating_point():
-            check_finite(x, key)
-        return x
+        """Observation ``key`` (b, n_obs_steps, ...) checked (``inputs.observation``)."""
+        hint = f" ({WRIST_HINT})" if key == "wrist_rgb" else ""
+        return observation(
+            obs, key, self.config.name, n_steps=self.config.n_obs_steps, b=b, hint=hint,
+            integer_ok=key == "wrist_rgb",
+        )  # fmt: skip
 
     def _read_obs(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor | None]:
         """Check every observation before any network runs -> the latest cloud (b, m, 3)

@@ -40,8 +40,14 @@ from ...envs import COLORS
 from ...geometry import rotation_6d_to_matrix
 from ...nn import farthest_point_sampling, gather_points
 from ..base import Policy, register_policy
-from ..components.fitting import InputPoints, as_float64, check_fit_cloud, fit_steps, fit_store
-from ..components.inputs import check_finite, check_point_cloud, unit_gravity
+from ..components.fitting import as_float64, check_fit_cloud, fit_steps, fit_store
+from ..components.inputs import (
+    PointCloudInputs,
+    check_finite,
+    check_point_cloud,
+    observation,
+    unit_gravity,
+)
 from ..components.language import build_language
 from ..keyframe_controller import KeyframeController
 from .colour_swaps import ColourSwaps, closed_vocabulary
@@ -53,7 +59,7 @@ from .fields import RotationField, TranslationField, lattice
 __all__ = ["EquActPolicy"]
 
 
-class EquActPolicy(InputPoints, Policy):
+class EquActPolicy(PointCloudInputs, Policy):
     """See the module docstring; ``predict_action(obs) -> (b, 1, 10)`` world frame (the
     generator is not used: the argmax is deterministic)."""
 
@@ -64,8 +70,6 @@ class EquActPolicy(InputPoints, Policy):
     def __init__(self, config: EquActConfig) -> None:
         super().__init__(config)
         c = config
-        self.observes_gravity = "gravity" in c.obs_keys
-        self.observes_rgb = "point_rgb" in c.obs_keys
         self.language_table, self.language = build_language(c.language)
         d = c.language.out_dim
         self.embedding = SceneEmbedding(
@@ -177,27 +181,10 @@ class EquActPolicy(InputPoints, Policy):
 
     # ---------------------------------------------------------------- input checks
     def _get(self, obs: Mapping[str, Any], key: str, b: int | None, width: int | None) -> Tensor:
-        c = self.config
-        x = obs.get(f"obs/{key}", obs.get(key))
-        if x is None:
-            hint = " (equimanip collect --point-rgb)" if key == "point_rgb" else ""
-            raise ValueError(
-                f"policy {c.name!r} needs observation key {key!r}; got {sorted(obs)}{hint}"
-            )
-        if not isinstance(x, Tensor):
-            raise ValueError(f"observation {key!r} must be a torch.Tensor, got {type(x).__name__}")
-        if x.ndim < 3 or x.shape[1] != 1 or (b is not None and x.shape[0] != b):
-            raise ValueError(
-                f"observation {key!r} must be (b{'' if b is None else f'={b}'}, 1, ...) (one "
-                f"observation step); got shape {tuple(x.shape)}"
-            )
-        if width is not None and x.shape[-1] != width:
-            raise ValueError(
-                f"observation {key!r} must have last dimension {width}; got {tuple(x.shape)}"
-            )
-        if not x.is_floating_point():
-            raise ValueError(f"observation {key!r} must be float; got dtype {x.dtype}")
-        check_finite(x, key)
+        """The one observation step of ``key`` (b, 1, ...) checked (``inputs.observation``)
+        -> (b, ...)."""
+        hint = " (equimanip collect --point-rgb)" if key == "point_rgb" else ""
+        x = observation(obs, key, self.config.name, n_steps=1, b=b, width=width, hint=hint)
         return x[:, -1]
 
     def _read_obs(self, obs: Mapping[str, Any]) -> dict[str, Tensor | None]:

@@ -39,7 +39,7 @@ from ..components.canon import (
     normalizer_layout,
     vectors_of_kind,
 )
-from ..components.inputs import check_finite, check_point_cloud, unit_gravity
+from ..components.inputs import PointCloudInputs, check_point_cloud, observation, unit_gravity
 from .config import EquiBotConfig
 from .encoder import SIM3Encoder
 from .unet import VecConditionalUnet1d
@@ -54,7 +54,7 @@ _N_ACT_VEC = sum(c.is_vector for c in ACTION_COMPONENTS)  # 3
 _N_ACT_SCA = len(ACTION_COMPONENTS) - _N_ACT_VEC  # 1
 
 
-class EquiBotPolicy(fitting.InputPoints, Policy):
+class EquiBotPolicy(PointCloudInputs, Policy):
     """See the module docstring; ``predict_action`` returns (b, horizon, 10), world frame."""
 
     config_class = EquiBotConfig
@@ -63,8 +63,6 @@ class EquiBotPolicy(fitting.InputPoints, Policy):
     def __init__(self, config: EquiBotConfig) -> None:
         super().__init__(config)
         c = config
-        self.observes_gravity = "gravity" in c.obs_keys
-        self.observes_rgb = "point_rgb" in c.obs_keys
         n_context = (
             _N_AGENT_VEC + int(self.observes_gravity) if c.encoder_context else 0
         )  # gripper position, its axes, gravity
@@ -155,63 +153,40 @@ class EquiBotPolicy(fitting.InputPoints, Policy):
         self, obs: Mapping[str, Tensor]
     ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
         """-> point cloud (b, t, n, 3), agent_pos (b, t, 13), unit gravity (b, 1, 3) or None,
-        point colours (b, t, n, 3) or None."""
+        point colours (b, t, n, 3) or None (``inputs.observation`` checks each key)."""
         c = self.config
-        out = []
-        for k in ("point_cloud", "agent_pos", "gravity")[: 2 + self.observes_gravity]:
-            x = obs.get(f"obs/{k}", obs.get(k))
-            if x is None:
-                raise ValueError(f"policy 'equibot' needs observation key {k!r}; got {sorted(obs)}")
-            if x.ndim < 3 or x.shape[1] != c.n_obs_steps:
-                raise ValueError(
-                    f"observation {k!r} must be (b, n_obs_steps={c.n_obs_steps}, "
-                    f"...); got shape {tuple(x.shape)}"
-                )
-            out.append(x)
-        pc, agent = out[:2]
+
+        def get(key: str, b: int | None = None, **kw: Any) -> Tensor:
+            return observation(obs, key, "equibot", n_steps=c.n_obs_steps, b=b, **kw)
+
+        pc = get("point_cloud", finite=False)  # checked on the points the encoder reads
         if pc.ndim != 4 or pc.shape[-1] < 3:
             raise ValueError(
                 f"observation 'point_cloud' must be (b, t, n, 3[+k]); got {tuple(pc.shape)}"
             )
+        b = pc.shape[0]
+        agent = get("agent_pos", b)
         if agent.ndim != 3 or agent.shape[-1] != 13:
             raise ValueError(
                 f"observation 'agent_pos' must be (b, t, 13); got {tuple(agent.shape)}"
             )
-        check_finite(agent, "agent_pos")
-        for k, x in (("point_cloud", pc), ("agent_pos", agent)):
-            if not x.is_floating_point():
-                raise ValueError(f"observation {k!r} must be float; got dtype {x.dtype}")
         dtype = self.encoder.edge.weight.dtype
-        gravity = self._unit_gravity(out[2], dtype) if self.observes_gravity else None
-        rgb = self._point_rgb(obs, pc.shape[:3], dtype) if self.observes_rgb else None
+        gravity = rgb = None
+        if self.observes_gravity:  # a direction: canonicalisation leaves it unchanged
+            g = get("gravity", b)
+            if g.ndim != 3 or g.shape[-1] != 3:
+                raise ValueError(f"observation 'gravity' must be (b, t, 3); got {tuple(g.shape)}")
+            gravity = unit_gravity(g[:, -1:].to(dtype))  # (b, 1, 3)
+        if self.observes_rgb:
+            x = get("point_rgb", b, hint=" (collect the demonstrations with --point-rgb)")
+            if tuple(x.shape) != (*pc.shape[:3], 3):
+                raise ValueError(
+                    f"observation 'point_rgb' must be (b, t, n, 3) like point_cloud's "
+                    f"{tuple(pc.shape[:3])}; got {tuple(x.shape)}"
+                )
+            rgb = x.to(dtype)
         # positions keep the caller's dtype: they are centred in float64 before the network
         return pc[..., :3], agent, gravity, rgb
-
-    @staticmethod
-    def _point_rgb(obs: Mapping[str, Tensor], bt_n: tuple[int, ...], dtype) -> Tensor:
-        """The observation's per-point colours (b, t, n, 3), checked against the cloud's shape."""
-        x = obs.get("obs/point_rgb", obs.get("point_rgb"))
-        if x is None:
-            raise ValueError(
-                f"policy 'equibot' needs observation key 'point_rgb'; got {sorted(obs)} "
-                "(collect the demonstrations with --point-rgb)"
-            )
-        if tuple(x.shape) != (*bt_n, 3):
-            raise ValueError(
-                f"observation 'point_rgb' must be (b, t, n, 3) like point_cloud's "
-                f"{tuple(bt_n)}; got {tuple(x.shape)}"
-            )
-        check_finite(x, "point_rgb")
-        return x.to(dtype)
-
-    @staticmethod
-    def _unit_gravity(g: Tensor, dtype: torch.dtype) -> Tensor:
-        """The latest step's gravity (b, t, 3) as a unit direction (b, 1, 3) (a direction:
-        canonicalisation leaves it unchanged)."""
-        if g.ndim != 3 or g.shape[-1] != 3:
-            raise ValueError(f"observation 'gravity' must be (b, t, 3); got {tuple(g.shape)}")
-        check_finite(g, "gravity")
-        return unit_gravity(g[:, -1:].to(dtype))
 
     def condition(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Observations (world frame) -> centroid (b, 3), scale (b,), frame Q (b, 3, 3) and the
