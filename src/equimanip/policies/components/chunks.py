@@ -26,6 +26,8 @@ from .canon import ACTION_COMPONENTS, Component, canonicalize, decanonicalize
 
 __all__ = [
     "N_VEC",
+    "Network",
+    "ChunkSampler",
     "flat_chunk",
     "from_canonical",
     "initial_noise",
@@ -37,6 +39,8 @@ __all__ = [
 ]
 
 N_VEC = 3  # position, x axis, y axis: the vectors of an action and of agent_pos alike
+# a sampler's network: x (b, ...), t (b,) -> (b, ...) (noise / clean sample, or velocity)
+Network = Callable[[Tensor, Tensor], Tensor]
 
 
 def flat_chunk(vectors: Tensor, scalars: Tensor) -> Tensor:
@@ -97,7 +101,7 @@ def from_canonical(
 
 def sample_in_frame(
     integrate: Callable[..., Tensor],
-    network: Callable[[Tensor, Tensor], Tensor],
+    network: Network,
     frame: Tensor,
     shape: tuple[int, ...],
     *,
@@ -136,3 +140,32 @@ def initial_noise(
     if tuple(noise.shape) != tuple(shape):
         raise ValueError(f"{who}: noise shape {tuple(noise.shape)} != {shape=}")
     return noise.clone()
+
+
+class ChunkSampler:
+    """What the samplers share (``DiffusionSampler``, ``FlowSampler``): ``sample`` starts from
+    ``noise`` (or fresh Gaussian noise of ``shape`` drawn with ``generator``) and runs the
+    subclass's loop ``_run(fn, x, generator)``."""
+
+    @torch.no_grad()
+    def sample(
+        self,
+        fn: Network,
+        shape: tuple[int, ...],
+        *,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> Tensor:
+        """``fn(x (b, ...), t (b,)) -> (b, ...)`` (the network: noise / clean sample, or
+        velocity; see the subclass's ``_run``) -> a sample of ``shape``. With the same noise
+        (or generator state) the result is identical."""
+        x = initial_noise(
+            shape, noise, generator=generator, device=device, dtype=dtype,
+            who=f"{type(self).__name__}.sample",
+        )  # fmt: skip
+        return self._run(fn, x, generator)
+
+    def _run(self, fn: Network, x: Tensor, generator: torch.Generator | None) -> Tensor:
+        raise NotImplementedError

@@ -12,13 +12,12 @@ Inference::
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from .chunks import initial_noise
+from .chunks import ChunkSampler, Network
 
 __all__ = ["DiffusionSampler", "SchedulerConfig"]
 
@@ -79,9 +78,10 @@ def _make_scheduler(cfg: SchedulerConfig):
     return DDIMScheduler(set_alpha_to_one=True, steps_offset=0, **common)
 
 
-class DiffusionSampler:
+class DiffusionSampler(ChunkSampler):
     """Forward noising for training and the reverse loop for inference (not an nn.Module: it
-    has no parameters, and is rebuilt from its config)."""
+    has no parameters, and is rebuilt from its config); ``sample(denoise, shape, *,
+    generator=, noise=, device=, dtype=)`` (:class:`~.chunks.ChunkSampler`)."""
 
     def __init__(self, config: SchedulerConfig) -> None:
         self.config = config
@@ -103,27 +103,10 @@ class DiffusionSampler:
         noisy = self._train.add_noise(x0, eps, t)
         return noisy, (eps if self.config.prediction_type == "epsilon" else x0), t
 
-    @torch.no_grad()
-    def sample(
-        self,
-        denoise: Callable[[Tensor, Tensor], Tensor],
-        shape: tuple[int, ...],
-        *,
-        generator: torch.Generator | None = None,
-        noise: Tensor | None = None,
-        device: torch.device | str | None = None,
-        dtype: torch.dtype = torch.float32,
-    ) -> Tensor:
-        """Run the reverse process from ``noise`` (or fresh Gaussian noise drawn with
-        ``generator``) -> clean sample of ``shape``.
-
-        ``denoise(x (b, ...), t (b,) int64) -> model output`` (noise or clean sample,
-        per ``prediction_type``). With the same generator state the result is identical.
-        """
-        x = initial_noise(
-            shape, noise, generator=generator, device=device, dtype=dtype,
-            who="DiffusionSampler.sample",
-        )  # fmt: skip
+    def _run(self, denoise: Network, x: Tensor, generator: torch.Generator | None) -> Tensor:
+        """The reverse process from ``x`` -> clean sample: ``denoise(x (b, ...), t (b,)
+        int64) -> model output`` (noise or clean sample, per ``prediction_type``); DDPM draws
+        its per-step noise with ``generator``."""
         sched = self._infer
         sched.set_timesteps(self.config.num_inference_steps, device=x.device)
         kwargs = {"generator": generator} if self.config.kind == "ddpm" else {"eta": 0.0}

@@ -18,13 +18,12 @@ Inference (``num_inference_steps`` Euler or midpoint steps from tau = 0 to 1)::
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from .chunks import initial_noise
+from .chunks import ChunkSampler, Network
 
 __all__ = ["FlowConfig", "FlowSampler"]
 
@@ -72,9 +71,10 @@ class FlowConfig:
             raise ValueError(f"{self.beta_cutoff=} must be in (0, 1]")
 
 
-class FlowSampler:
+class FlowSampler(ChunkSampler):
     """Training pairs and the integration loop of rectified flow (no parameters: rebuilt from
-    its config, like :class:`DiffusionSampler`)."""
+    its config, like :class:`DiffusionSampler`); ``sample(velocity, shape, *, generator=,
+    noise=, device=, dtype=)`` (:class:`~.chunks.ChunkSampler`)."""
 
     def __init__(self, config: FlowConfig) -> None:
         self.config = config
@@ -123,25 +123,9 @@ class FlowSampler:
         t = tau.to(a.dtype).reshape(b, *([1] * (a.ndim - 1)))
         return (1.0 - t) * eps + t * a, a - eps, tau
 
-    @torch.no_grad()
-    def sample(
-        self,
-        velocity: Callable[[Tensor, Tensor], Tensor],
-        shape: tuple[int, ...],
-        *,
-        generator: torch.Generator | None = None,
-        noise: Tensor | None = None,
-        device: torch.device | str | None = None,
-        dtype: torch.dtype = torch.float32,
-    ) -> Tensor:
-        """Integrate ``dx/dtau = velocity(x (b, ...), tau (b,))`` from ``noise`` at tau = 0
-        (or Gaussian noise of ``shape`` drawn with ``generator``) to tau = 1, in
-        ``num_inference_steps`` equal steps. Deterministic given the noise.
-        """
-        x = initial_noise(
-            shape, noise, generator=generator, device=device, dtype=dtype,
-            who="FlowSampler.sample",
-        )  # fmt: skip
+    def _run(self, velocity: Network, x: Tensor, generator: torch.Generator | None) -> Tensor:
+        """Integrate ``dx/dtau = velocity(x (b, ...), tau (b,))`` from ``x`` at tau = 0 to
+        tau = 1 in ``num_inference_steps`` equal steps (deterministic given ``x``)."""
         n = self.config.num_inference_steps
         b, dt = x.shape[0], 1.0 / n
 

@@ -19,10 +19,11 @@ invariant: colours, finger, the wrist image, whose camera rides on the gripper),
 layers' SO(3) equivariance gives SIM(3) equivariance of the policy.
 
 Sampling runs in the frame of the latest gripper orientation ``Q`` (Gram-Schmidt of its
-observed axes): the sampler's state is ``Q^T x`` (the l = 1 rows of the SH noise rotated by
-D_1(Q^T) = Q^T), the network is rotated around it. ``Q`` rotates with the scene and the
-Gaussian is isotropic, so the distribution is unchanged and the same seed maps ``g·obs`` to
-``g·action`` exactly (DDPM's per-step noise and per-component clipping included).
+observed axes; ``components.chunks.sample_in_frame``): the sampler's state is ``Q^T x``
+(the l = 1 rows of the SH noise rotated by D_1(Q^T) = Q^T), the network is rotated around
+it. ``Q`` rotates with the scene and the Gaussian is isotropic, so the distribution is
+unchanged and the same seed maps ``g·obs`` to ``g·action`` exactly (DDPM's per-step noise and
+per-component clipping included).
 """
 
 from __future__ import annotations

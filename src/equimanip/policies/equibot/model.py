@@ -14,10 +14,11 @@ Everything between canonicalisation and decanonicalisation sees only centred, sc
 quantities, so SO(3) equivariance of the layers gives SIM(3) equivariance of the policy.
 
 Sampling is run in the frame of the latest gripper orientation ``Q`` (Gram-Schmidt of the
-observed gripper axes): the sampler's state is ``Q^T x`` and the denoiser is rotated around it.
-Since ``Q`` rotates with the scene and the Gaussian is isotropic, the sampled distribution is
-unchanged, and the SAME noise seed maps ``g·obs`` to ``g·action`` exactly (also with the
-sampler's per-component clipping, which acts in that invariant frame).
+observed gripper axes; ``components.chunks.sample_in_frame``): the sampler's state is
+``Q^T x`` and the denoiser is rotated around it. Since ``Q`` rotates with the scene and the
+Gaussian is isotropic, the sampled distribution is unchanged, and the SAME noise seed maps
+``g·obs`` to ``g·action`` exactly (also with the sampler's per-component clipping, which acts
+in that invariant frame).
 """
 
 from __future__ import annotations
