@@ -11,7 +11,7 @@ from ._activation import (
     default_s2_resolution,
     s2_activation_equivariance_error,
 )
-from ._attention import GaussianRBF, GraphAttentionBlock
+from ._attention import FILMS, GaussianRBF, GraphAttentionBlock
 from ._fem import FeatureEnhancement
 from ._film import DegreeScaleFiLM, EFiLM, iFiLM
 from ._linear import EquivariantLinear, check_sh_features
@@ -42,6 +42,7 @@ from ._vector_neurons import (
 )
 
 __all__ = [
+    "FILMS",
     "DegreeScaleFiLM",
     "EdgeFrame",
     "EFiLM",

@@ -37,7 +37,10 @@ from ._points import _check_xyz, gather_points, knn
 from ._pool import check_sh_feature
 from ._so2_conv import SO2Convolution
 
-__all__ = ["GaussianRBF", "GraphAttentionBlock"]
+__all__ = ["FILMS", "GaussianRBF", "GraphAttentionBlock"]
+
+# how an invariant condition modulates the feed-forward: every degree (iFiLM) or l = 0 only
+FILMS = ("ifilm", "film")
 
 
 class GaussianRBF(nn.Module):
@@ -75,6 +78,7 @@ class GraphAttentionBlock(nn.Module):
             resolution `s2_resolution`, default chosen from lmax) or "gate" (NormGate; exact).
         cond_dim: size of an invariant condition `cond (b, cond_dim)` applied by an `iFiLM` to
             the feed-forward's hidden features (0: no condition, the block takes none).
+        film: "ifilm" (every degree scaled, l = 0 shifted) or "film" (l = 0 only).
 
     forward(xyz_src (b, n, 3), feat_src (b, n, M, c_src), xyz_dst (b, q, 3),
             feat_dst (b, q, M, c_dst), idx (b, q, k) optional kNN of dst among src,
@@ -98,6 +102,7 @@ class GraphAttentionBlock(nn.Module):
         alpha_channels: int = 8,
         c_ffn: int | None = None,
         ffn_activation: str = "separable_s2",
+        film: str = "ifilm",
         s2_resolution: tuple[int, int] | None = None,
         cond_dim: int = 0,
     ) -> None:
@@ -151,7 +156,11 @@ class GraphAttentionBlock(nn.Module):
 
         self.norm_ffn = EquivariantRMSNorm(lmax, c_out)
         self.ffn_in = EquivariantLinear(lmax, c_out, c_ffn)
-        self.ffn_film = iFiLM(lmax, c_ffn, cond_dim) if cond_dim else None
+        if film not in FILMS:
+            raise ValueError(f"film={film!r} must be one of {FILMS}")
+        self.ffn_film = (
+            iFiLM(lmax, c_ffn, cond_dim, scalars_only=film == "film") if cond_dim else None
+        )
         self.ffn_act = (
             SeparableS2Activation(lmax, c_ffn, resolution=s2_resolution)
             if ffn_activation == "separable_s2"

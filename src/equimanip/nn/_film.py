@@ -37,28 +37,45 @@ def _check_cond(cond: Tensor, dim: int, name: str = "cond") -> None:
 class iFiLM(nn.Module):  # noqa: N801 - the paper's name
     """Invariant FiLM: ``MLP(cond) -> (gamma, beta)`` for l = 0 and ``alpha_l`` for l > 0.
 
-    ``y_0 = (1 + gamma) * x_0 + beta``; ``y_l = (1 + alpha_l) * x_l`` (per channel).
+    ``y_0 = (1 + gamma) * x_0 + beta``; ``y_l = (1 + alpha_l) * x_l`` (per channel). With
+    ``scalars_only`` it is plain FiLM on the invariant part (``alpha_l = 0``: the l > 0 features
+    pass unchanged), EquAct's "iFiLM -> FiLM" ablation.
     x: ``(..., M, c)``; cond: ``(..., cond_dim)`` invariant (e.g. a language embedding) whose
     leading dims broadcast against x's leading dims (unsqueeze a per-batch cond to ``(b, 1, d)``
     for ``x (b, n, M, c)``). The MLP's last layer starts at zero (identity).
     """
 
-    def __init__(self, lmax: int, channels: int, cond_dim: int, hidden: int | None = None) -> None:
+    def __init__(
+        self,
+        lmax: int,
+        channels: int,
+        cond_dim: int,
+        hidden: int | None = None,
+        *,
+        scalars_only: bool = False,
+    ) -> None:
         super().__init__()
         _check_pos_int("channels", channels)
         _check_pos_int("cond_dim", cond_dim)
         self.lmax, self.channels, self.cond_dim = lmax, channels, cond_dim
+        self.scalars_only = bool(scalars_only)
         self.rep_in = self.rep_out = SHLayout(lmax, channels)
-        self.mlp = _mlp(cond_dim, hidden or max(cond_dim, channels), (lmax + 2) * channels)
+        n_scales = 1 if scalars_only else lmax + 1
+        self.mlp = _mlp(cond_dim, hidden or max(cond_dim, channels), (n_scales + 1) * channels)
         # row -> index into (scale rows 0..lmax): row 0 uses gamma (index 0), degree l uses l
         self.register_buffer("scale_row", degree_of_row(lmax), persistent=False)
 
     def extra_repr(self) -> str:
-        return f"{self.rep_in}, cond_dim={self.cond_dim}"
+        extra = ", scalars_only=True" if self.scalars_only else ""
+        return f"{self.rep_in}, cond_dim={self.cond_dim}{extra}"
 
     def forward(self, x: Tensor, cond: Tensor) -> Tensor:
         check_sh_features(x, self.lmax, self.channels)
         _check_cond(cond, self.cond_dim)
+        if self.scalars_only:
+            gamma, beta = self.mlp(cond).unflatten(-1, (2, self.channels)).unbind(-2)
+            y0 = (1.0 + gamma[..., None, :]) * x[..., :1, :] + beta[..., None, :]
+            return torch.cat([y0, x[..., 1:, :]], dim=-2)
         p = self.mlp(cond).unflatten(-1, (self.lmax + 2, self.channels))  # (..., lmax+2, c)
         scale = 1.0 + p[..., : self.lmax + 1, :]  # gamma (l=0), alpha_1..alpha_lmax
         beta = p[..., self.lmax + 1 :, :]  # (..., 1, c)

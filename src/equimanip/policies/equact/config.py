@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from ...nn import FILMS
 from ...reps import healpix_so3_grid_size
 from .._validate import check_bool, check_choice, check_int, check_number
 from ..base import PolicyConfig
@@ -14,6 +15,7 @@ from ..components.language import LanguageConfig, resolve_language_encoder
 __all__ = ["EquActConfig", "GRID_FRAMES", "PRESETS", "equact_preset"]
 
 GRID_FRAMES = ("gripper", "world")
+TRANS_LABELS = ("nearest", "soft")
 _OBS_KEYS = ("point_cloud", "agent_pos", "gravity", "point_rgb")
 _FFN = ("gate", "separable_s2")
 
@@ -92,6 +94,22 @@ class EquActConfig(PolicyConfig):
             blocks apart. The dataset's vocabulary is closed under the swaps
             (``make_dataset``). Needs "point_rgb"; beyond the paper.
         max_keyframes: keyframe budget per episode of the controller.
+
+    The paper's ablations and the authors' recipe, as options (defaults: this project's):
+        world_axes: the world's x, y, z axes as three more l = 1 inputs on every point, with
+            ``grid_frame="world"`` the "no equ." ablation: the same layers, fed world-axis
+            features, so the network may read world directions (not equivariant).
+        film: how the instruction modulates the blocks' feed-forward: "ifilm" (every degree
+            scaled, l = 0 shifted) or "film" (l = 0 only; the paper's "iFiLM -> FiLM").
+        trans_label: the translation target at every level: "nearest" (one-hot at the
+            candidate nearest the keyframe) or "soft" (the authors': a Boltzmann label
+            ``softmax(-|c - target| / trans_label_temp)`` over the candidates).
+        trans_label_temp: the soft label's temperature (canonical m; authors: 1 cm).
+        rot_loss_weight: the rotation loss's weight (the authors': 10).
+        augment_tilt_deg, augment_yaw_deg: in training, every sample's scene and keyframe are
+            turned about the cloud's centroid by a random rotation: up to this tilt about x
+            and y, and up to this yaw about z (the authors: small tilts, 45 degrees of yaw;
+            0, 0: off).
     """
 
     presets: ClassVar[dict[str, dict[str, Any]]] = {
@@ -198,6 +216,13 @@ class EquActConfig(PolicyConfig):
     colour_queries: int = 0
     colour_swaps: bool = False
     max_keyframes: int = 12
+    world_axes: bool = False
+    film: str = "ifilm"
+    trans_label: str = "nearest"
+    trans_label_temp: float = 0.01
+    rot_loss_weight: float = 1.0
+    augment_tilt_deg: float = 0.0
+    augment_yaw_deg: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -246,6 +271,15 @@ class EquActConfig(PolicyConfig):
                 f"EquActConfig: {self.colour_queries=} needs 'point_rgb' in {self.obs_keys=}"
             )
         check_bool(who, "trans_offset", self.trans_offset)
+        check_bool(who, "world_axes", self.world_axes)
+        check_choice(who, "film", self.film, FILMS)
+        check_choice(who, "trans_label", self.trans_label, TRANS_LABELS)
+        check_number(who, "trans_label_temp", self.trans_label_temp)
+        check_number(who, "rot_loss_weight", self.rot_loss_weight)
+        for f in ("augment_tilt_deg", "augment_yaw_deg"):
+            check_number(who, f, getattr(self, f), strict=False)
+            if getattr(self, f) > 180:
+                raise ValueError(f"EquActConfig.{f}={getattr(self, f)!r} must be <= 180")
         if not (math.isfinite(self.crop_radius) and self.crop_radius >= 0):
             raise ValueError(f"EquActConfig.{self.crop_radius=} must be >= 0 (0: no crop)")
         if self.mmax > self.lmax or self.rot_mmax > self.rot_lmax:

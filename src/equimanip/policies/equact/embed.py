@@ -112,14 +112,16 @@ class SceneEmbedding(nn.Module):
         gravity: bool,
         rgb: bool,
         grid_frame: str = "gripper",
+        world_axes: bool = False,
     ) -> None:
         super().__init__()
         self.n_points, self.crop_radius = n_points, float(crop_radius)
         self.virtual_points, self.virtual_spacing = virtual_points, float(virtual_spacing)
         self.gravity, self.rgb, self.grid_frame = gravity, rgb, grid_frame
+        self.world_axes = world_axes
         v = virtual_points
         self.n_scalars = 3 + 3 * rgb + (v if v > 1 else 0)
-        self.n_vectors = 2 + int(gravity) + 3
+        self.n_vectors = 2 + int(gravity) + 3 + 3 * int(world_axes)
         self.c_in = max(self.n_scalars, self.n_vectors)
 
     def extra_repr(self) -> str:
@@ -176,6 +178,9 @@ class SceneEmbedding(nn.Module):
             vectors.append(gravity.to(f64)[:, None].expand(b, s0, 3))
         mask = is_virtual[..., None]
         vectors += [rot[:, None, :, i] * mask for i in range(3)]  # axes on virtual points only
+        if self.world_axes:  # the "no equ." ablation: world directions, the same in any scene
+            eye = torch.eye(3, dtype=f64, device=points.device)
+            vectors += [eye[i].expand(b, s0, 3) for i in range(3)]
         feat = xyz.new_zeros(b, s0, 4, self.c_in)
         feat[:, :, 0, : len(scalars)] = torch.stack(scalars, dim=-1)
         feat[:, :, 1:, : len(vectors)] = torch.stack(vectors, dim=-1)

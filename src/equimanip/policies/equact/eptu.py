@@ -56,6 +56,7 @@ class EPTU(nn.Module):
         cond_dim: int,
         ffn_activation: str = "gate",
         upsample_k: int = 3,
+        film: str = "ifilm",
     ) -> None:
         super().__init__()
         if len(channels) != len(samples) + 1:
@@ -76,6 +77,7 @@ class EPTU(nn.Module):
                 r_max=r_max * 2**level,
                 cond_dim=cond_dim,
                 ffn_activation=ffn_activation,
+                film=film,
             )
 
         self.stem = block(channels[0], channels[0], 0)

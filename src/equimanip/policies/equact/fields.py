@@ -65,13 +65,13 @@ class TranslationField(nn.Module):
 
     def __init__(
         self, *, c_src: int, channels: int, k: int, heads: int, n_rbf: int, r_max: float,
-        cond_dim: int,
+        cond_dim: int, film: str = "ifilm",
     ) -> None:  # fmt: skip
         super().__init__()
         self.c_src, self.channels = c_src, channels
         self.block = GraphAttentionBlock(
             1, 1, c_src, channels, channels, heads=heads, k=k, n_rbf=n_rbf, r_max=r_max,
-            cond_dim=cond_dim, ffn_activation="gate",
+            cond_dim=cond_dim, ffn_activation="gate", film=film,
         )  # fmt: skip
         self.query = nn.Parameter(torch.randn(self.levels, channels))  # l = 0 of a candidate
         self.readout = nn.ModuleList(_mlp(channels) for _ in range(self.levels))
@@ -107,13 +107,13 @@ class RotationField(nn.Module):
     def __init__(
         self, *, c_src: int, lmax_src: int, lmax: int, mmax: int, channels: int, k: int,
         heads: int, n_rbf: int, r_max: float, cond_dim: int, grid_level: int,
-        ffn_activation: str = "gate",
+        ffn_activation: str = "gate", film: str = "ifilm",
     ) -> None:  # fmt: skip
         super().__init__()
         self.lmax, self.lmax_src, self.channels = lmax, lmax_src, channels
         self.block = GraphAttentionBlock(
             lmax, mmax, c_src, channels, channels, heads=heads, k=k, n_rbf=n_rbf, r_max=r_max,
-            cond_dim=cond_dim, ffn_activation=ffn_activation,
+            cond_dim=cond_dim, ffn_activation=ffn_activation, film=film,
         )  # fmt: skip
         self.query = nn.Parameter(torch.randn(channels))
         self.sconv = SphericalConv(lmax, channels, 1, grid_level)

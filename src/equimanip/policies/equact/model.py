@@ -40,6 +40,7 @@ from ...envs import COLORS
 from ...geometry import rotation_6d_to_matrix
 from ...nn import farthest_point_sampling, gather_points
 from ..base import Policy, register_policy
+from ..components.augment import augment_rotations
 from ..components.fitting import as_float64, check_fit_cloud, fit_steps, fit_store
 from ..components.inputs import (
     PointCloudInputs,
@@ -80,6 +81,7 @@ class EquActPolicy(PointCloudInputs, Policy):
             gravity=self.observes_gravity,
             rgb=self.observes_rgb,
             grid_frame=c.grid_frame,
+            world_axes=c.world_axes,
         )
         # the instruction's colours and widths (beyond the paper; see EquActConfig)
         k = c.colour_queries
@@ -98,9 +100,10 @@ class EquActPolicy(PointCloudInputs, Policy):
             cond_dim=d,
             ffn_activation=c.ffn_activation,
             upsample_k=c.upsample_k,
+            film=c.film,
         )
         c0 = c.channels[0]
-        common = dict(c_src=c0, heads=c.heads, n_rbf=c.n_rbf, cond_dim=d)
+        common = dict(c_src=c0, heads=c.heads, n_rbf=c.n_rbf, cond_dim=d, film=c.film)
         self.translation = TranslationField(
             channels=c.trans_channels, k=c.trans_k, r_max=c.trans_r_max, **common
         )
@@ -368,6 +371,9 @@ class EquActPolicy(PointCloudInputs, Policy):
         a = self._check_action(batch)  # (b, 10) world
         if self.colour_swaps is not None and self.training:
             batch = self._swap_colours(batch)
+        c = self.config
+        if self.training and (c.augment_tilt_deg or c.augment_yaw_deg):
+            batch, a = augment_rotations(batch, a, c.augment_tilt_deg, c.augment_yaw_deg)
         scene, cond, feat = self.encode(batch)
         target = scene.to_canonical(a[:, None, :3])[:, 0]  # (b, 3) float64
         loss_t, metrics = self._translation_loss(scene, cond, feat, target)
@@ -375,7 +381,7 @@ class EquActPolicy(PointCloudInputs, Policy):
         loss_r, rot_err = self._rotation_loss(coeffs, scene.frame, _rotation(a[:, 3:9]))
         close = (a[:, 9] > 0).to(open_logit.dtype)
         loss_o = F.binary_cross_entropy_with_logits(open_logit, close)
-        loss = loss_t + loss_r + loss_o
+        loss = loss_t + c.rot_loss_weight * loss_r + loss_o
         metrics.update(
             loss=loss,
             loss_trans=loss_t,
@@ -389,7 +395,8 @@ class EquActPolicy(PointCloudInputs, Policy):
     def _translation_loss(
         self, scene: Scene, cond: Tensor, feat: Tensor, target: Tensor
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """Cross-entropy to the candidate nearest ``target`` (b, 3) canonical at every level,
+        """Cross-entropy to the candidate nearest ``target`` (b, 3) canonical at every level
+        (``trans_label="soft"``: to the Boltzmann label over the candidates' distances),
         levels 2 and 3 centred on the previous level's nearest candidate (teacher forcing:
         every candidate is known up front, so the three levels are scored in one call), and
         the offset's smooth L1 from the last level's nearest candidate."""
@@ -400,7 +407,12 @@ class EquActPolicy(PointCloudInputs, Policy):
                 cands.append(self.lattice_candidates(scene, level, cands[-1][ar, labels[-1]]))
             labels.append((cands[-1] - target[:, None]).norm(dim=-1).argmin(dim=1))  # (b,)
         scores, offsets = self.translation([0, 1, 2], scene.xyz, feat, cands, cond)
-        loss = sum(F.cross_entropy(s, y) for s, y in zip(scores, labels))
+        if self.config.trans_label == "soft":
+            temp = self.config.trans_label_temp
+            soft = [torch.softmax(-(q - target[:, None]).norm(dim=-1) / temp, -1) for q in cands]
+            loss = sum(F.cross_entropy(s, p.to(s.dtype)) for s, p in zip(scores, soft))
+        else:
+            loss = sum(F.cross_entropy(s, y) for s, y in zip(scores, labels))
         if self.config.trans_offset:  # in units of the finest spacing
             unit = self.lattice_spacing(3)
             rest = (target - cands[-1][ar, labels[-1]]) / unit
