@@ -21,6 +21,7 @@ from ...nn import evenly_spaced, subset_indices
 __all__ = [
     "PointCloudInputs",
     "check_finite",
+    "check_keyframe_action",
     "check_point_cloud",
     "observation",
     "unit_gravity",
@@ -87,6 +88,21 @@ def check_point_cloud(points: Tensor, k: int, name: str = "point_cloud") -> tupl
             f"{hint}, so its scale cannot be normalised"
         )
     return centroid, spread
+
+
+def check_keyframe_action(batch: Mapping[str, Any]) -> Tensor:
+    """A keyframe policy's training target ``batch["action"]`` (b, 1, 10) checked (shape,
+    float, finite) -> (b, 10)."""
+    if "action" not in batch:
+        raise ValueError(f"batch needs key 'action'; got {sorted(batch)}")
+    a = batch["action"]
+    if not isinstance(a, Tensor) or a.ndim != 3 or a.shape[1:] != (1, 10):
+        shape = tuple(a.shape) if isinstance(a, Tensor) else type(a).__name__
+        raise ValueError(f"batch['action'] must be (b, 1, 10) (the next keyframe); got {shape}")
+    if not a.is_floating_point():
+        raise ValueError(f"batch['action'] must be float; got dtype {a.dtype}")
+    check_finite(a, "action")
+    return a[:, 0]
 
 
 def unit_gravity(g: Tensor) -> Tensor:

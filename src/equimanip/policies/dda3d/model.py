@@ -38,11 +38,17 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ...geometry import rotation_6d_to_matrix
-from ...nn import farthest_point_sampling, fps_tie_rtol, gather_points, subset_indices
+from ...nn import farthest_point_sampling, fps_tie_rtol, gather_points
 from ..base import Policy, register_policy
 from ..components.embedding import sinusoidal_embedding
+from ..components.fitting import as_float64, check_fit_cloud, fit_steps, fit_store
 from ..components.flow import FlowSampler
-from ..components.inputs import check_finite, check_point_cloud
+from ..components.inputs import (
+    PointCloudInputs,
+    check_keyframe_action,
+    check_point_cloud,
+    observation,
+)
 from ..components.language import LanguageTable
 from ..keyframe_controller import KeyframeController
 from .attention import Positions, RotaryCode3D, TokenBlock
@@ -50,14 +56,12 @@ from .config import DDA3DConfig
 
 __all__ = ["DDA3DPolicy"]
 
-_FIT_MAX_FRAMES = 4096
-
 
 def _mlp(d_in: int, dim: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, dim), nn.GELU(), nn.Linear(dim, dim))
 
 
-class DDA3DPolicy(Policy):
+class DDA3DPolicy(PointCloudInputs, Policy):
     """See the module docstring; ``predict_action(obs, generator) -> (b, 1, 10)`` world frame."""
 
     config_class = DDA3DConfig
@@ -67,7 +71,6 @@ class DDA3DPolicy(Policy):
     def __init__(self, config: DDA3DConfig) -> None:
         super().__init__(config)
         c = config
-        self.observes_rgb = "point_rgb" in c.obs_keys
         self.language_table = LanguageTable(
             c.language.encoder, max_tokens=c.language.max_tokens, dim=c.language.learned_dim
         )
@@ -104,20 +107,19 @@ class DDA3DPolicy(Policy):
         """The reference spread, the position scale (unless the config fixes it) and the
         language table, from a :class:`~equimanip.data.KeyframeDataset` or a store."""
         c = self.config
-        store = getattr(data, "store", data)
+        store = fit_store(data, c.obs_keys, c.name)
         dataset = data if hasattr(data, "pairs") else self.make_dataset(store)
-        pc = np.asarray(store["point_cloud"])
-        if pc.ndim != 3 or pc.shape[-1] < 3:
-            raise ValueError(
-                f"policy {c.name!r} needs 'point_cloud' of shape (steps, n, 3); the dataset's "
-                f"has shape {pc.shape}"
-            )
+        pc = store["point_cloud"]
+        pc = as_float64(pc[fit_steps(len(pc))])
+        check_fit_cloud(pc, c.name)
         if pc.shape[1] < c.n_points:
             raise ValueError(self._too_few(pc.shape[1], "the dataset's 'point_cloud'"))
-        steps = np.linspace(0, len(pc) - 1, min(len(pc), _FIT_MAX_FRAMES)).round().astype(int)
-        _, spread = check_point_cloud(torch.as_tensor(pc[steps, :, :3], dtype=torch.float64), 0)
+        _, spread = check_point_cloud(pc[..., :3], 0)
         s, k = dataset.pairs[:, 0], dataset.pairs[:, 1]
-        moves = np.asarray(store["action"])[k, :3] - np.asarray(store["agent_pos"])[s, :3]
+        moves = (
+            np.asarray(store["action"][k[:, None]])[:, 0, :3]
+            - np.asarray(store["agent_pos"][s[:, None]])[:, 0, :3]
+        )
         scale = c.pos_scale or float(np.sqrt(np.mean(np.square(moves))))
         if not (np.isfinite(scale) and scale > 0):
             raise ValueError(
@@ -144,23 +146,9 @@ class DDA3DPolicy(Policy):
 
     # ---------------------------------------------------------------- inputs
     def _get(self, obs: Mapping[str, Any], key: str, b: int | None, width: int | None) -> Tensor:
-        x = obs.get(f"obs/{key}", obs.get(key))
-        if x is None:
-            hint = " (equimanip collect --point-rgb)" if key == "point_rgb" else ""
-            raise ValueError(
-                f"policy {self.config.name!r} needs observation key {key!r}; got "
-                f"{sorted(obs)}{hint}"
-            )
-        if not isinstance(x, Tensor) or not x.is_floating_point():
-            what = x.dtype if isinstance(x, Tensor) else type(x).__name__
-            raise ValueError(f"observation {key!r} must be a float torch.Tensor; got {what}")
-        ok = x.ndim >= 3 and x.shape[1] == 1 and (b is None or x.shape[0] == b)
-        if not ok or (width is not None and x.shape[-1] != width):
-            raise ValueError(
-                f"observation {key!r} must be (b, 1, ..., {width or 'd'}) (one step, b = "
-                f"{b or 'the batch'}); got shape {tuple(x.shape)}"
-            )
-        check_finite(x, key)
+        """The latest step (b, ...) of observation ``key``, checked."""
+        hint = " (equimanip collect --point-rgb)" if key == "point_rgb" else ""
+        x = observation(obs, key, self.config.name, n_steps=1, b=b, width=width, hint=hint)
         return x[:, -1]
 
     def _too_few(self, n: int, what: str) -> str:
@@ -193,8 +181,7 @@ class DDA3DPolicy(Policy):
         if n < c.n_points:
             raise ValueError(self._too_few(n, "observation 'point_cloud'"))
         check_point_cloud(pc[..., :3], 0, name="point_cloud")
-        random = self.training and c.random_input_points
-        idx = subset_indices(b, n, c.input_points, random=random, device=pc.device)
+        idx = self._input_indices(b, n, pc.device)
         xyz = gather_points(pc[..., :3].to(torch.float64), idx)
         fps = farthest_point_sampling(xyz, c.n_points, tie_rtol=fps_tie_rtol(pc.dtype))
         out = {"xyz": gather_points(xyz, fps), "rgb": None}
@@ -264,7 +251,7 @@ class DDA3DPolicy(Policy):
 
     # ---------------------------------------------------------------- policy API
     def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        a = self._check_action(batch)
+        a = check_keyframe_action(batch)
         enc = self.encode(batch)
         y_tau, target, tau = self.flow.noise(self._state(enc, a))
         v = self.velocity(enc, y_tau, tau)
@@ -315,16 +302,6 @@ class DDA3DPolicy(Policy):
             generator=torch.Generator().manual_seed(seed),
             max_keyframes=self.config.max_keyframes,
         )
-
-    def _check_action(self, batch: Mapping[str, Tensor]) -> Tensor:
-        a = batch.get("action")
-        if not isinstance(a, Tensor) or a.ndim != 3 or a.shape[1:] != (1, 10):
-            shape = tuple(a.shape) if isinstance(a, Tensor) else type(a).__name__
-            raise ValueError(f"batch['action'] must be (b, 1, 10) (the next keyframe); got {shape}")
-        if not a.is_floating_point():
-            raise ValueError(f"batch['action'] must be float; got dtype {a.dtype}")
-        check_finite(a, "action")
-        return a[:, 0]
 
 
 register_policy("dda3d")(DDA3DConfig, DDA3DPolicy)

@@ -44,7 +44,7 @@ from ..components.augment import augment_rotations
 from ..components.fitting import as_float64, check_fit_cloud, fit_steps, fit_store
 from ..components.inputs import (
     PointCloudInputs,
-    check_finite,
+    check_keyframe_action,
     check_point_cloud,
     observation,
     unit_gravity,
@@ -368,7 +368,7 @@ class EquActPolicy(PointCloudInputs, Policy):
 
     # ---------------------------------------------------------------- policy API
     def compute_loss(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        a = self._check_action(batch)  # (b, 10) world
+        a = check_keyframe_action(batch)  # (b, 10) world
         if self.colour_swaps is not None and self.training:
             batch = self._swap_colours(batch)
         c = self.config
@@ -465,19 +465,6 @@ class EquActPolicy(PointCloudInputs, Policy):
             generator=torch.Generator().manual_seed(seed),
             max_keyframes=self.config.max_keyframes,
         )
-
-    # ---------------------------------------------------------------- helpers
-    def _check_action(self, batch: Mapping[str, Tensor]) -> Tensor:
-        if "action" not in batch:
-            raise ValueError(f"batch needs key 'action'; got {sorted(batch)}")
-        a = batch["action"]
-        if not isinstance(a, Tensor) or a.ndim != 3 or a.shape[1:] != (1, 10):
-            shape = tuple(a.shape) if isinstance(a, Tensor) else type(a).__name__
-            raise ValueError(f"batch['action'] must be (b, 1, 10) (the next keyframe); got {shape}")
-        if not a.is_floating_point():
-            raise ValueError(f"batch['action'] must be float; got dtype {a.dtype}")
-        check_finite(a, "action")
-        return a[:, 0]
 
 
 def _rotation(d6: Tensor) -> Tensor:
