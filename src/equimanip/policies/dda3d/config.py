@@ -80,8 +80,6 @@ class DDA3DConfig(PolicyConfig):
             input_points=512,
             n_points=256,
             dim=96,
-            heads=4,
-            context_layers=2,
             denoiser_layers=3,
         ),
         "paper": dict(),

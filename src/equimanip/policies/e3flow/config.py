@@ -60,32 +60,17 @@ SHARED_PRESETS: dict[str, dict[str, Any]] = {
     ),
     # 2 CPU cores, ~30 minutes: 256 points, levels 32 -> 8, U-Net 16/32/64 over 16 -> 8 -> 4
     "cpu": dict(
-        horizon=16,
-        n_action_steps=8,
         input_points=256,
         encoder_samples=(32, 8),
         encoder_channels=(8, 16, 32),
         cond_channels=32,
         knn_k=8,
-        heads=4,
-        r_max=0.15,
         unet_widths=(16, 32, 64),
         time_embed_dim=64,
     ),
-    # Tables C.2 / C.3: 1024 points, 128-d point features and FEM output, horizon 16 / 8
-    "paper": dict(
-        horizon=16,
-        n_action_steps=8,
-        input_points=1024,
-        encoder_samples=(256, 64, 16),
-        encoder_channels=(32, 64, 64, 128),
-        cond_channels=128,
-        knn_k=16,
-        heads=4,
-        r_max=0.15,
-        unet_widths=(64, 128, 256),
-        time_embed_dim=128,
-    ),
+    # Tables C.2 / C.3 (1024 points, 128-d point features and FEM output, horizon 16 / 8): the
+    # field defaults
+    "paper": dict(),
 }
 
 

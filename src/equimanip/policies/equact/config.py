@@ -18,6 +18,9 @@ GRID_FRAMES = ("gripper", "world")
 TRANS_LABELS = ("nearest", "soft")
 _OBS_KEYS = ("point_cloud", "agent_pos", "gravity", "point_rgb")
 _FFN = ("gate", "separable_s2")
+# the EPTU's sizes of the "tiny" and "cpu" presets: lmax 2, |m| <= 1, 2 heads, 8 radial
+# functions, gate activations
+_SMALL: dict[str, Any] = dict(lmax=2, mmax=1, heads=2, n_rbf=8, ffn_activation="gate")
 
 
 @dataclass(kw_only=True)
@@ -117,18 +120,14 @@ class EquActConfig(PolicyConfig):
         # any size on this machine; tests/policies/test_equact.py covers the levels), a learned
         # language table, 576 rotations
         "tiny": dict(
+            _SMALL,
             obs_keys=("point_cloud", "agent_pos", "gravity"),
             n_points=24,
             virtual_points=1,
-            lmax=2,
-            mmax=1,
             samples=(),
             channels=(8,),
             knn_k=4,
-            heads=2,
-            n_rbf=8,
             r_max=0.2,
-            ffn_activation="gate",
             trans_candidates=(8, 3, 3),
             trans_half_widths=(0.15, 0.05),
             trans_channels=8,
@@ -146,18 +145,13 @@ class EquActConfig(PolicyConfig):
         # 2 CPU cores: 256 points, three levels of 16-32-64 channels at lmax 2, gate activations,
         # 4,608 rotations at lmax 3, the best 4 refined 3 times
         "cpu": dict(
+            _SMALL,
             input_points=512,
             n_points=256,
-            virtual_points=3,
-            lmax=2,
-            mmax=1,
             samples=(64, 16),
             channels=(16, 32, 64),
             knn_k=8,
-            heads=2,
-            n_rbf=8,
             r_max=0.15,
-            ffn_activation="gate",
             trans_candidates=(48, 5, 5),
             trans_half_widths=(0.16, 0.04),
             trans_channels=16,
@@ -168,8 +162,6 @@ class EquActConfig(PolicyConfig):
             rot_k=8,
             rot_grid_level=2,
             rot_label_deg=10.0,
-            rot_refine_steps=3,
-            rot_refine_top=4,
             language=dict(dim=64, layers=1, heads=4, out_dim=64),
         ),
         "paper": dict(),

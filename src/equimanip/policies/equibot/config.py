@@ -73,20 +73,14 @@ class EquiBotConfig(PolicyConfig):
             scalar_widths=(8, 8),
             step_embed_dim=8,
         ),
-        # small enough to train on 2 CPU cores: latest cloud only, at most 128 points (the
-        # encoder's per-edge layer costs 3.5x less than at 256 points); the encoder sees the
-        # gripper and gravity and adds 8 keypoints (not in the paper)
+        # the field defaults' sizes, small enough to train on 2 CPU cores; latest cloud only, at
+        # most 128 points (the encoder's per-edge layer costs 3.5x less than at 256 points); the
+        # encoder sees the gripper and gravity and adds 8 keypoints (not in the paper)
         "cpu": dict(
-            encoder_hidden=32,
-            encoder_latent=16,
-            encoder_layers=2,
             encoder_context=True,
             encoder_keypoints=8,
-            widths=(32, 64, 128),
             encode_all_frames=False,
             input_points=128,
-            step_embed_dim=64,
-            scheduler=dict(kind="ddim", num_train_timesteps=100, num_inference_steps=8),
         ),
         # the paper: encoder 4 layers x 128, U-Net 256/512/1024, DDPM 100
         "paper": dict(
