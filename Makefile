@@ -25,7 +25,7 @@ RECIPE := --preset cpu --batch-size 32 --warmup 200 --no-progress
 DP3_FLAGS := --lr 3e-4
 EQUIBOT_FLAGS := --lr 1e-3 --compile
 
-.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact repro-dda3d repro-tilt
+.PHONY: install test demo lint bench repro repro-envs repro-baselines repro-equibot repro-e3flow repro-dp repro-equact repro-dda3d repro-tilt gpu-check
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -166,6 +166,12 @@ repro-equact: $(RUNS)/$(EQUACT_STORE).zarr
 	  $(EQ) eval --run $(RUNS)/$(EQUACT_RUN) --task $$task --settings $(EVAL_SETTINGS) \
 	    --episodes $(EQUACT_EPISODES) --workers 2 --no-progress || exit 1; \
 	done
+
+# On a machine with a CUDA GPU: every family's paper-size network trained 300 steps at batch 8,
+# steps/s, peak memory and predict_action latency at b = 1 (docs/performance.md; a few minutes)
+gpu-check: $(STAMP)
+	$(BIN)/pip install --quiet -e '.[language]'
+	$(EQ) bench device --device cuda --preset paper --steps 300 --batch-size 8
 
 # DDA3D, the non-equivariant keyframe baseline (docs/dda3d.md), on EquAct's store and budget
 # (the same batch, learning rate and warm-up), evaluated as EquAct is

@@ -58,6 +58,10 @@ BENCHES: dict[str, tuple[str, str]] = {
         "equimanip.commands.bench_policies",
         "inference latency per chunk, policies side by side",
     ),
+    "device": (
+        "equimanip.commands.bench_device",
+        "every family's paper size trained and run on a GPU (steps/s, memory, latency)",
+    ),
 }
 
 

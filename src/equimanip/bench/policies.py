@@ -34,6 +34,8 @@ ROWS: list[tuple[str, str, str, dict]] = [
     ("sdp paper (DDPM 100)", "sdp", "paper", {}),
     ("equact cpu (one keyframe)", "equact", "cpu", {}),
     ("equact paper (one keyframe)", "equact", "paper", {}),
+    ("dda3d cpu (Euler 10)", "dda3d", "cpu", {}),
+    ("dda3d paper (Euler 10)", "dda3d", "paper", {}),
 ]
 
 
@@ -48,15 +50,10 @@ def _store(n_points: int) -> ReplayStore:
 
 
 def build(name: str, preset: str, scheduler: dict):
+    """Policy ``name`` at ``preset`` (a family without a "paper" preset: its defaults, the
+    paper's sizes) with ``scheduler`` overrides, in eval mode."""
     cls = config_class(name)
-    if preset == "cpu":
-        cfg = cls.cpu()
-    elif name == "equibot":
-        from ..policies.equibot import equibot_preset
-
-        cfg = equibot_preset(preset)
-    else:  # dp3's, e3flow's and sdp's defaults are the paper's sizes
-        cfg = cls()
+    cfg = cls.preset(preset if preset in cls.preset_names() else "default")
     if scheduler:
         cfg = dataclasses.replace(cfg, scheduler=dataclasses.replace(cfg.scheduler, **scheduler))
     return make_policy(cfg).eval()
