@@ -18,6 +18,7 @@ __all__ = [
     "check_int",
     "check_ints",
     "check_number",
+    "check_obs_keys",
     "check_unet",
     "is_int",
 ]
@@ -68,6 +69,23 @@ def check_choice(owner: str, name: str, v: Any, choices: Iterable[Any]) -> None:
 def check_instance(owner: str, name: str, v: Any, cls: type) -> None:
     if not isinstance(v, cls):
         raise ValueError(f"{owner}.{name} must be a {cls.__name__}, got {v!r}")
+
+
+def check_obs_keys(
+    owner: str,
+    obs_keys: Iterable[str],
+    allowed: Iterable[str],
+    policy: str,
+    required: tuple[str, ...] = ("point_cloud", "agent_pos"),
+) -> None:
+    """A point-cloud policy's ``obs_keys`` must contain every ``required`` key and only
+    ``allowed`` ones (``policy``, its registered name, is named in the message)."""
+    obs_keys, allowed = tuple(obs_keys), tuple(allowed)
+    if not set(required) <= set(obs_keys):
+        need = " and ".join(repr(k) for k in required)
+        raise ValueError(f"{owner}.obs_keys={obs_keys!r} must contain {need}")
+    if not set(obs_keys) <= set(allowed):
+        raise ValueError(f"{owner}.obs_keys={obs_keys!r}: {policy} observes only {allowed}")
 
 
 def check_unet(owner: str, config: Any, widths: str, embed_dim: str) -> None:

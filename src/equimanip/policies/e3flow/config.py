@@ -17,6 +17,7 @@ from .._validate import (
     check_int,
     check_ints,
     check_number,
+    check_obs_keys,
     check_unet,
 )
 from ..base import PolicyConfig
@@ -214,12 +215,7 @@ class SphericalPolicyConfig(PolicyConfig):
                 f"{who}.{self.point_dim=} must be 3: per-point colours enter through the "
                 "'point_rgb' observation key (equimanip collect --point-rgb)"
             )
-        if "point_cloud" not in self.obs_keys or "agent_pos" not in self.obs_keys:
-            raise ValueError(f"{who}.{self.obs_keys=} must contain 'point_cloud' and 'agent_pos'")
-        allowed = _POINT_KEYS + self.extra_obs_keys()
-        extra = sorted(set(self.obs_keys) - set(allowed))
-        if extra:
-            raise ValueError(f"{who}.{self.obs_keys=}: {self.name} observes only {allowed}")
+        check_obs_keys(who, self.obs_keys, _POINT_KEYS + self.extra_obs_keys(), self.name)
 
     @classmethod
     def extra_obs_keys(cls) -> tuple[str, ...]:

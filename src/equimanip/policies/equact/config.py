@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from ...nn import FILMS
 from ...reps import healpix_so3_grid_size
 from .._validate import check_bool, check_choice, check_int, check_number
-from ..base import PolicyConfig
-from ..components.language import LanguageConfig, resolve_language_encoder
+from ..components.keyframe_config import KeyframeConfig
 
 __all__ = ["EquActConfig", "GRID_FRAMES", "PRESETS", "equact_preset"]
 
@@ -24,7 +23,7 @@ _SMALL: dict[str, Any] = dict(lmax=2, mmax=1, heads=2, n_rbf=8, ffn_activation="
 
 
 @dataclass(kw_only=True)
-class EquActConfig(PolicyConfig):
+class EquActConfig(KeyframeConfig):
     """EquAct (ICLR 2026): language-conditioned SE(3)/SIM(3)-equivariant keyframe policy.
 
     Lengths are canonical metres: world metres divided by the scene's scale (the latest cloud's
@@ -35,14 +34,10 @@ class EquActConfig(PolicyConfig):
         obs_keys: "point_cloud" and "agent_pos" (required); "gravity" (an l = 1 input on every
             point); "point_rgb" (each point's colour, three l = 0 inputs: the tasks name their
             targets by colour).
-        input_points: at most this many points of the observed cloud, at evenly spaced indices
-            (a choice independent of the coordinates: the symmetry stays exact; it bounds the
-            cost of the crop and farthest-point sampling); 0 = all.
-        random_input_points: in training (``policy.train()``) the ``input_points`` are a
-            random subset instead (all points in a random order when ``input_points`` is 0), a
-            new draw per sample and step, so farthest-point sampling sees another cloud every
-            time: 10 demonstrations give 330 keyframes, and a fixed subset lets the network
-            memorise its exact points. Evaluation keeps the evenly spaced indices.
+        input_points, random_input_points, language, max_keyframes: see
+            :class:`KeyframeConfig` (``input_points`` bounds the cost of the crop and
+            farthest-point sampling; ``random_input_points`` shows farthest-point sampling
+            another cloud every time, so the network cannot memorise a frame's exact points).
         n_points: cloud points kept, by farthest-point sampling of the cropped cloud: the
             EPTU's first level (with the virtual gripper points in front).
         crop_radius: the cloud is cropped to a ball around its centroid of this radius in units
@@ -81,7 +76,6 @@ class EquActConfig(PolicyConfig):
         grid_frame: the frame of the translation lattices and the rotation grid: "gripper"
             (the latest gripper rotation: moves with the scene, exact argmax equivariance) or
             "world" (the world axes: not equivariant; an ablation the tests show failing).
-        language: the instruction branch ("auto" is resolved when the config is built).
         colour_queries: K > 0 (needs "point_rgb"; beyond the paper): the instruction's
             condition gives K colours q_k and widths w_k (a linear map), and every cloud point
             gets K more l = 0 inputs exp(-|rgb - q_k|^2 / 2 w_k^2), so that "the red block"
@@ -96,7 +90,6 @@ class EquActConfig(PolicyConfig):
             a network can memorise by its geometry; under swaps only the words tell the
             blocks apart. The dataset's vocabulary is closed under the swaps
             (``make_dataset``). Needs "point_rgb"; beyond the paper.
-        max_keyframes: keyframe budget per episode of the controller.
 
     The paper's ablations and the authors' recipe, as options (defaults: this project's):
         world_axes: the world's x, y, z axes as three more l = 1 inputs on every point, with
@@ -167,13 +160,10 @@ class EquActConfig(PolicyConfig):
         "paper": dict(),
     }
 
+    allowed_obs_keys: ClassVar[tuple[str, ...]] = _OBS_KEYS
+
     name: str = "equact"
-    n_obs_steps: int = 1
-    horizon: int = 1
-    n_action_steps: int = 1
-    obs_keys: tuple[str, ...] = ("point_cloud", "agent_pos", "gravity", "point_rgb")
-    input_points: int = 0
-    random_input_points: bool = True
+    obs_keys: tuple[str, ...] = _OBS_KEYS
     n_points: int = 2048
     crop_radius: float = 3.0
     virtual_points: int = 3
@@ -204,10 +194,8 @@ class EquActConfig(PolicyConfig):
     rot_refine_steps: int = 3
     rot_refine_top: int = 4
     grid_frame: str = "gripper"
-    language: LanguageConfig = field(default_factory=LanguageConfig)
     colour_queries: int = 0
     colour_swaps: bool = False
-    max_keyframes: int = 12
     world_axes: bool = False
     film: str = "ifilm"
     trans_label: str = "nearest"
@@ -222,37 +210,15 @@ class EquActConfig(PolicyConfig):
         self.channels = tuple(self.channels)
         self.trans_candidates = tuple(self.trans_candidates)
         self.trans_half_widths = tuple(float(h) for h in self.trans_half_widths)
-        if (self.n_obs_steps, self.horizon, self.n_action_steps) != (1, 1, 1):
-            raise ValueError(
-                f"EquActConfig: {self.n_obs_steps=}, {self.horizon=}, {self.n_action_steps=} "
-                "must all be 1 (one observation -> the next keyframe)"
-            )
         who = "EquActConfig"
-        if self.action_dim != 10:
-            raise ValueError(f"EquActConfig.{self.action_dim=} must be 10")
-        if self.point_dim != 3:
-            raise ValueError(
-                f"EquActConfig.{self.point_dim=} must be 3: colours enter through the "
-                "'point_rgb' observation key (equimanip collect --point-rgb)"
-            )
-        if "point_cloud" not in self.obs_keys or "agent_pos" not in self.obs_keys:
-            raise ValueError(f"EquActConfig.{self.obs_keys=} must contain point_cloud, agent_pos")
-        extra = sorted(set(self.obs_keys) - set(_OBS_KEYS))
-        if extra:
-            raise ValueError(f"EquActConfig.{self.obs_keys=}: equact observes only {_OBS_KEYS}")
-        for f in ("n_points", "virtual_points", "lmax", "knn_k", "heads", "n_rbf", "upsample_k",
+        for f in ("virtual_points", "lmax", "knn_k", "heads", "n_rbf", "upsample_k",
                   "trans_channels", "trans_k", "rot_lmax", "rot_channels", "rot_k",
-                  "rot_refine_top", "max_keyframes"):  # fmt: skip
+                  "rot_refine_top"):  # fmt: skip
             check_int(who, f, getattr(self, f))
         for f in ("mmax", "rot_mmax", "rot_refine_steps", "colour_queries"):
             check_int(who, f, getattr(self, f), 0)
         for f in ("virtual_spacing", "r_max", "trans_r_max", "rot_r_max", "rot_label_deg"):
             check_number(who, f, getattr(self, f))
-        check_int(who, "input_points", self.input_points, 0, "(0 = all)")
-        if self.input_points and self.input_points < self.n_points:
-            raise ValueError(
-                f"EquActConfig: {self.input_points=} must be 0 (all) or >= {self.n_points=}"
-            )
         check_bool(who, "colour_swaps", self.colour_swaps)
         if self.colour_swaps and "point_rgb" not in self.obs_keys:
             raise ValueError(
@@ -331,12 +297,6 @@ class EquActConfig(PolicyConfig):
                 f"EquActConfig: {self.rot_refine_top=} exceeds the grid's {self.rot_grid_size}"
             )
         check_choice(who, "grid_frame", self.grid_frame, GRID_FRAMES)
-        if isinstance(self.language, dict):
-            self.language = LanguageConfig(**self.language)
-        if not isinstance(self.language, LanguageConfig):
-            raise ValueError(f"EquActConfig.language must be a LanguageConfig: {self.language!r}")
-        # the saved config names the encoder the weights were trained with
-        self.language.encoder = resolve_language_encoder(self.language.encoder)
 
     @property
     def levels(self) -> tuple[int, ...]:

@@ -12,6 +12,7 @@ from .._validate import (
     check_int,
     check_ints,
     check_number,
+    check_obs_keys,
     check_unet,
 )
 from ..base import PolicyConfig
@@ -20,6 +21,8 @@ from .encoder import GROUPS, POOLINGS
 from .unet import default_scalar_widths
 
 __all__ = ["EquiBotConfig", "PRESETS", "equibot_preset"]
+
+_OBS_KEYS = ("point_cloud", "agent_pos", "gravity", "point_rgb")
 
 
 @dataclass(kw_only=True)
@@ -140,14 +143,7 @@ class EquiBotConfig(PolicyConfig):
             raise ValueError(
                 f"{who}.{self.input_points=} must be 0 (all) or >= knn_k + 1 = {self.knn_k + 1}"
             )
-        if "point_cloud" not in self.obs_keys or "agent_pos" not in self.obs_keys:
-            raise ValueError(f"{self.obs_keys=} must contain 'point_cloud' and 'agent_pos'")
-        extra = set(self.obs_keys) - {"point_cloud", "agent_pos", "gravity", "point_rgb"}
-        if extra:
-            raise ValueError(
-                f"{self.obs_keys=}: equibot observes only 'point_cloud', 'agent_pos', "
-                f"'gravity' and 'point_rgb'; not {sorted(extra)}"
-            )
+        check_obs_keys(who, self.obs_keys, _OBS_KEYS, self.name)
         if self.action_dim != 10:
             raise ValueError(f"{self.action_dim=} must be 10 (position + 6-D rotation + finger)")
         check_ints(who, "widths", self.widths)
