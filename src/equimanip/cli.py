@@ -22,46 +22,39 @@ import os
 import sys
 import traceback
 
-# command -> module exposing a dataclass `Args` and `main(args) -> int`
-COMMANDS: dict[str, tuple[str, str]] = {
-    "check": (
-        "equimanip.commands.check",
-        "equivariance table of every layer and equivariant policy",
-    ),
-    "collect": ("equimanip.commands.collect", "run a scripted expert, write demos to a zarr store"),
-    "render": ("equimanip.commands.render", "GIF of an expert rollout"),
-    "train": ("equimanip.commands.train", "train a registered policy on a zarr store"),
-    "import": (
-        "equimanip.commands.dataset_import",
-        "a LeRobot v3 / robomimic / zarr dataset -> a zarr store",
-    ),
-    "export": ("equimanip.commands.dataset_export", "a zarr store -> a LeRobot v3.0 dataset"),
-    "eval": ("equimanip.commands.eval", "evaluate a run under canonical / se3 / sim3 / tilt"),
-    "plot": ("equimanip.commands.plot", "success against the tilt angle from eval results (PNG)"),
-    "serve": (
-        "equimanip.commands.serve",
-        "serve a run to robots over websockets (msgpack + numpy)",
-    ),
-    "view": ("equimanip.commands.view", "3-D viewer of a store's episodes (browser, PNG, HTML)"),
+# command -> (module under equimanip.commands exposing a dataclass `Args` and
+# `main(args) -> int`, what it does)
+_COMMANDS = {
+    "check": ("check", "equivariance table of every layer and equivariant policy"),
+    "collect": ("collect", "run a scripted expert, write demos to a zarr store"),
+    "render": ("render", "GIF of an expert rollout"),
+    "train": ("train", "train a registered policy on a zarr store"),
+    "import": ("dataset_import", "a LeRobot v3 / robomimic / zarr dataset -> a zarr store"),
+    "export": ("dataset_export", "a zarr store -> a LeRobot v3.0 dataset"),
+    "eval": ("eval", "evaluate a run under canonical / se3 / sim3 / tilt"),
+    "plot": ("plot", "success against the tilt angle from eval results (PNG)"),
+    "serve": ("serve", "serve a run to robots over websockets (msgpack + numpy)"),
+    "view": ("view", "3-D viewer of a store's episodes (browser, PNG, HTML)"),
     "demo": (
-        "equimanip.commands.demo",
+        "demo",
         "the main job: collect, train dp3 and EquiBot side by side, evaluate, table and GIFs",
     ),
 }
-BENCHES: dict[str, tuple[str, str]] = {
-    "ops": (
-        "equimanip.commands.bench_ops",
-        "time equivariant ops (SO(2) conv vs tensor product, ...)",
-    ),
-    "env": ("equimanip.commands.bench_env", "control steps per second of the benchmark tasks"),
-    "policies": (
-        "equimanip.commands.bench_policies",
-        "inference latency per chunk, policies side by side",
-    ),
+_BENCHES = {
+    "ops": ("bench_ops", "time equivariant ops (SO(2) conv vs tensor product, ...)"),
+    "env": ("bench_env", "control steps per second of the benchmark tasks"),
+    "policies": ("bench_policies", "inference latency per chunk, policies side by side"),
     "device": (
-        "equimanip.commands.bench_device",
+        "bench_device",
         "every family's paper size trained and run on a GPU (steps/s, memory, latency)",
     ),
+}
+# command -> (its module, what it does)
+COMMANDS: dict[str, tuple[str, str]] = {
+    k: (f"equimanip.commands.{m}", doc) for k, (m, doc) in _COMMANDS.items()
+}
+BENCHES: dict[str, tuple[str, str]] = {
+    k: (f"equimanip.commands.{m}", doc) for k, (m, doc) in _BENCHES.items()
 }
 
 

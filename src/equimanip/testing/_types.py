@@ -42,20 +42,39 @@ def _scale_pow(g: Sim3, p: float, x: Tensor) -> Tensor | float:
     return 1.0 if p == 0 else g.scale.to(x.dtype) ** p
 
 
+def _by_method(name: str, method: str, doc: str) -> type[TensorType]:
+    """A frozen dataclass ``name`` (no fields) whose ``apply(g, x)`` is ``g.<method>(x)``."""
+
+    def apply(self: TensorType, g: Sim3, x: Tensor) -> Tensor:
+        return getattr(g, method)(x)
+
+    body = {"__doc__": doc, "__module__": __name__, "__qualname__": name, "apply": apply}
+    return dataclass(frozen=True)(type(name, (TensorType,), body))
+
+
+# the types the group element moves with one of its own methods
+Point = _by_method("Point", "apply_points", "(..., 3) positions: s R x + t.")
+Rotation = _by_method(
+    "Rotation", "apply_rotations", "(..., 3, 3) orientations (body -> world): R Q."
+)
+Pose = _by_method("Pose", "apply_poses", "(..., 4, 4) rigid poses.")
+PointCloud = _by_method(
+    "PointCloud",
+    "apply_point_cloud",
+    "(..., n, 3 [+ k]) xyz moved, extra per-point features (rgb) unchanged.",
+)
+Action = _by_method("Action", "apply_action", "(..., 10) position + 6-D rotation + finger command.")
+AgentPos = _by_method(
+    "AgentPos", "apply_agent_pos", "(..., 13) position + row-major rotation + finger opening."
+)
+
+
 @dataclass(frozen=True)
 class Invariant(TensorType):
     """Unchanged by g (scalars, invariant features, language embeddings)."""
 
     def apply(self, g: Sim3, x: Tensor) -> Tensor:
         return x
-
-
-@dataclass(frozen=True)
-class Point(TensorType):
-    """(..., 3) positions: s R x + t."""
-
-    def apply(self, g: Sim3, x: Tensor) -> Tensor:
-        return g.apply_points(x)
 
 
 @dataclass(frozen=True)
@@ -104,46 +123,6 @@ class SH(TensorType):
         d = wigner_D(self.lmax, g.rotation.to(x.dtype))  # (m, m)
         y = torch.movedim(x, self.axis, -1) @ d.transpose(-1, -2)
         return _scale_pow(g, self.scale_power, x) * torch.movedim(y, -1, self.axis)
-
-
-@dataclass(frozen=True)
-class Rotation(TensorType):
-    """(..., 3, 3) orientations (body -> world): R Q."""
-
-    def apply(self, g: Sim3, x: Tensor) -> Tensor:
-        return g.apply_rotations(x)
-
-
-@dataclass(frozen=True)
-class Pose(TensorType):
-    """(..., 4, 4) rigid poses."""
-
-    def apply(self, g: Sim3, x: Tensor) -> Tensor:
-        return g.apply_poses(x)
-
-
-@dataclass(frozen=True)
-class PointCloud(TensorType):
-    """(..., n, 3 [+ k]) xyz moved, extra per-point features (rgb) unchanged."""
-
-    def apply(self, g: Sim3, x: Tensor) -> Tensor:
-        return g.apply_point_cloud(x)
-
-
-@dataclass(frozen=True)
-class Action(TensorType):
-    """(..., 10) position + 6-D rotation + finger command."""
-
-    def apply(self, g: Sim3, x: Tensor) -> Tensor:
-        return g.apply_action(x)
-
-
-@dataclass(frozen=True)
-class AgentPos(TensorType):
-    """(..., 13) position + row-major rotation + finger opening."""
-
-    def apply(self, g: Sim3, x: Tensor) -> Tensor:
-        return g.apply_agent_pos(x)
 
 
 @dataclass(frozen=True)
