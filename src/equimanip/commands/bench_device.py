@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 from equimanip.bench.device import device_rows
 
+from ._common import at_least
+
 __all__ = ["Args", "main"]
 
 
@@ -28,11 +30,8 @@ class Args:
     json: bool = False
 
     def __post_init__(self) -> None:
-        if self.steps < 2:
-            raise ValueError(f"steps={self.steps} must be >= 2 (the first is not timed)")
-        for name in ("batch_size", "repeats"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        at_least(self, 2, "steps", note="the first is not timed")
+        at_least(self, 1, "batch_size", "repeats")
 
 
 def main(args: Args) -> int:

@@ -14,7 +14,7 @@ from equimanip.bench.env import (
     one_core,
 )
 
-from ._common import pick
+from ._common import at_least, pick
 
 __all__ = ["Args", "main"]
 
@@ -37,16 +37,8 @@ class Args:
     seed: int = 0  # first episode seed
 
     def __post_init__(self) -> None:
-        if self.steps < 1:
-            raise ValueError(f"steps must be >= 1, got {self.steps=}")
-        if self.warmup < 0:
-            raise ValueError(f"warmup must be >= 0, got {self.warmup=}")
-        if self.repeats < 1:
-            raise ValueError(f"repeats must be >= 1, got {self.repeats=}")
-        if self.n_points < 1:
-            raise ValueError(f"n_points must be >= 1, got {self.n_points=}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed=}")
+        at_least(self, 1, "steps", "repeats", "n_points")
+        at_least(self, 0, "warmup", "seed")
         if self.obs_mode not in ("full", "pc", "rgb", "state"):
             raise ValueError(f"obs_mode must be full | pc | rgb | state, got {self.obs_mode=}")
 

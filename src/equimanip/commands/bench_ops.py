@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 from equimanip.bench.ops import format_table, run
 
+from ._common import at_least
+
 __all__ = ["Args", "main"]
 
 
@@ -37,16 +39,8 @@ class Args:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("repeats", "channels", "points", "k", "cloud"):
-            v = getattr(self, name)
-            if v < 1:
-                raise ValueError(f"{name} must be >= 1, got {name}={v!r}")
-        if self.threads < 0:
-            raise ValueError(f"threads must be >= 0, got threads={self.threads!r}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got seed={self.seed!r}")
-        if self.lmax < 0:
-            raise ValueError(f"lmax must be >= 0, got lmax={self.lmax!r}")
+        at_least(self, 1, "repeats", "channels", "points", "k", "cloud")
+        at_least(self, 0, "threads", "seed", "lmax")
         if not 0 <= self.mmax <= self.lmax:
             raise ValueError(f"mmax must be in [0, lmax={self.lmax}], got mmax={self.mmax!r}")
         if self.k > self.cloud:

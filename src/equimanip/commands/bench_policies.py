@@ -10,6 +10,8 @@ import torch
 
 from equimanip.bench.policies import time_policies
 
+from ._common import at_least
+
 __all__ = ["Args", "main"]
 
 
@@ -29,9 +31,7 @@ class Args:
     json: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("repeats", "n_points", "threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {name}={getattr(self, name)}")
+        at_least(self, 1, "repeats", "n_points", "threads")
 
 
 def main(args: Args) -> int:

@@ -27,6 +27,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from ._common import at_least, in_range
+
 __all__ = ["Args", "main"]
 
 _LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
@@ -69,16 +71,12 @@ class Args:
         self.run = Path(self.run)
         if self.ready_file is not None:
             self.ready_file = Path(self.ready_file)
-        if not 0 <= self.port <= 65535:
-            raise ValueError(f"port={self.port} must be in [0, 65535] (0: a free port)")
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads={self.threads} must be >= 1 (or unset: the cores)")
+        in_range(self, "port", 0, 65535, "0: a free port")
+        at_least(self, 1, "threads", note="or unset: the cores")
         if not self.max_message_mb * 2**20 >= 1024:
             raise ValueError(f"max_message_mb={self.max_message_mb} must be >= 0.001")
-        if self.max_batch < 1:
-            raise ValueError(f"max_batch={self.max_batch} must be >= 1 (1: no batching)")
-        if not 0 <= self.batch_window_ms <= 1000:
-            raise ValueError(f"batch_window_ms={self.batch_window_ms} must be in [0, 1000]")
+        at_least(self, 1, "max_batch", note="1: no batching")
+        in_range(self, "batch_window_ms", 0, 1000)
         if self.token == "":
             raise ValueError("token='' is empty: give a secret or leave it unset")
 

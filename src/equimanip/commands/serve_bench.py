@@ -13,7 +13,7 @@ from pathlib import Path
 
 from equimanip.serve.bench import bench, markdown
 
-from ._common import pick
+from ._common import at_least, in_range, pick
 
 __all__ = ["Args", "main"]
 
@@ -45,18 +45,11 @@ class Args:
     json: bool = False
 
     def __post_init__(self) -> None:
-        if self.clients < 1:
-            raise ValueError(f"clients={self.clients} must be >= 1")
-        if not self.seconds > 0:
-            raise ValueError(f"seconds={self.seconds} must be > 0")
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads={self.threads} must be >= 1 (or unset: the cores)")
-        if self.n_points < 1:
-            raise ValueError(f"n_points={self.n_points} must be >= 1")
-        if self.max_batch < 1:
-            raise ValueError(f"max_batch={self.max_batch} must be >= 1 (1: no batched row)")
-        if not 0 <= self.batch_window_ms <= 1000:
-            raise ValueError(f"batch_window_ms={self.batch_window_ms} must be in [0, 1000]")
+        at_least(self, 1, "clients", "n_points")
+        at_least(self, 0, "seconds", strict=True)
+        at_least(self, 1, "threads", note="or unset: the cores")
+        at_least(self, 1, "max_batch", note="1: no batched row")
+        in_range(self, "batch_window_ms", 0, 1000)
         if self.preset not in ("tiny", "cpu", "paper"):
             raise ValueError(f"preset={self.preset!r} must be tiny, cpu or paper")
 

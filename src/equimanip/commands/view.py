@@ -22,6 +22,8 @@ from typing import Annotated
 
 import tyro
 
+from ._common import at_least, in_range
+
 __all__ = ["Args", "main"]
 
 _LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
@@ -54,12 +56,8 @@ class Args:
 
     def __post_init__(self) -> None:
         self.store = Path(self.store)
-        if self.episode < 0:
-            raise ValueError(f"episode={self.episode} must be >= 0")
-        if self.step < 0:
-            raise ValueError(f"step={self.step} must be >= 0")
-        if not 0 <= self.port <= 65535:
-            raise ValueError(f"port={self.port} must be in [0, 65535] (0: a free port)")
+        at_least(self, 0, "episode", "step")
+        in_range(self, "port", 0, 65535, "0: a free port")
         if self.point_size is not None and not self.point_size > 0:
             raise ValueError(f"point_size={self.point_size} must be > 0 (metres)")
         if self.export is not None and Path(self.export).suffix.lower() not in _SUFFIXES:
