@@ -134,7 +134,7 @@ class EquActConfig(KeyframeConfig):
             rot_refine_steps=1,
             rot_refine_top=2,
             language=dict(encoder="learned", learned_dim=16, dim=16, layers=1, heads=2, out_dim=16),
-        ),
+        ),  # fmt: skip
         # 2 CPU cores: 256 points, three levels of 16-32-64 channels at lmax 2, gate activations,
         # 4,608 rotations at lmax 3, the best 4 refined 3 times
         "cpu": dict(
@@ -156,7 +156,7 @@ class EquActConfig(KeyframeConfig):
             rot_grid_level=2,
             rot_label_deg=10.0,
             language=dict(dim=64, layers=1, heads=4, out_dim=64),
-        ),
+        ),  # fmt: skip
         "paper": dict(),
     }
 
