@@ -20,6 +20,30 @@ _FFN = ("gate", "separable_s2")
 # the EPTU's sizes of the "tiny" and "cpu" presets: lmax 2, |m| <= 1, 2 heads, 8 radial
 # functions, gate activations
 _SMALL: dict[str, Any] = dict(lmax=2, mmax=1, heads=2, n_rbf=8, ffn_activation="gate")
+# one line per block: the EPTU, the translation field, the rotation field
+# fmt: off
+# tests: 24 points, the EPTU's first level only (each block costs ~10 ms of overhead at any size
+# on this machine; tests/policies/test_equact.py covers the levels), a learned language table,
+# 576 rotations
+_TINY: dict[str, Any] = dict(
+    _SMALL,
+    obs_keys=("point_cloud", "agent_pos", "gravity"),
+    n_points=24, virtual_points=1, samples=(), channels=(8,), knn_k=4, r_max=0.2,
+    trans_candidates=(8, 3, 3), trans_half_widths=(0.15, 0.05), trans_channels=8, trans_k=4,
+    rot_lmax=2, rot_mmax=1, rot_channels=8, rot_k=4, rot_grid_level=1, rot_label_deg=20.0,
+    rot_refine_steps=1, rot_refine_top=2,
+    language=dict(encoder="learned", learned_dim=16, dim=16, layers=1, heads=2, out_dim=16),
+)
+# 2 CPU cores: 256 points, three levels of 16-32-64 channels at lmax 2, gate activations, 4,608
+# rotations at lmax 3, the best 4 refined 3 times
+_CPU: dict[str, Any] = dict(
+    _SMALL,
+    input_points=512, n_points=256, samples=(64, 16), channels=(16, 32, 64), knn_k=8, r_max=0.15,
+    trans_candidates=(48, 5, 5), trans_half_widths=(0.16, 0.04), trans_channels=16, trans_k=8,
+    rot_lmax=3, rot_mmax=2, rot_channels=16, rot_k=8, rot_grid_level=2, rot_label_deg=10.0,
+    language=dict(dim=64, layers=1, heads=4, out_dim=64),
+)
+# fmt: on
 
 
 @dataclass(kw_only=True)
@@ -108,57 +132,7 @@ class EquActConfig(KeyframeConfig):
             0, 0: off).
     """
 
-    presets: ClassVar[dict[str, dict[str, Any]]] = {
-        # tests: 24 points, the EPTU's first level only (each block costs ~10 ms of overhead at
-        # any size on this machine; tests/policies/test_equact.py covers the levels), a learned
-        # language table, 576 rotations
-        "tiny": dict(
-            _SMALL,
-            obs_keys=("point_cloud", "agent_pos", "gravity"),
-            n_points=24,
-            virtual_points=1,
-            samples=(),
-            channels=(8,),
-            knn_k=4,
-            r_max=0.2,
-            trans_candidates=(8, 3, 3),
-            trans_half_widths=(0.15, 0.05),
-            trans_channels=8,
-            trans_k=4,
-            rot_lmax=2,
-            rot_mmax=1,
-            rot_channels=8,
-            rot_k=4,
-            rot_grid_level=1,
-            rot_label_deg=20.0,
-            rot_refine_steps=1,
-            rot_refine_top=2,
-            language=dict(encoder="learned", learned_dim=16, dim=16, layers=1, heads=2, out_dim=16),
-        ),  # fmt: skip
-        # 2 CPU cores: 256 points, three levels of 16-32-64 channels at lmax 2, gate activations,
-        # 4,608 rotations at lmax 3, the best 4 refined 3 times
-        "cpu": dict(
-            _SMALL,
-            input_points=512,
-            n_points=256,
-            samples=(64, 16),
-            channels=(16, 32, 64),
-            knn_k=8,
-            r_max=0.15,
-            trans_candidates=(48, 5, 5),
-            trans_half_widths=(0.16, 0.04),
-            trans_channels=16,
-            trans_k=8,
-            rot_lmax=3,
-            rot_mmax=2,
-            rot_channels=16,
-            rot_k=8,
-            rot_grid_level=2,
-            rot_label_deg=10.0,
-            language=dict(dim=64, layers=1, heads=4, out_dim=64),
-        ),  # fmt: skip
-        "paper": dict(),
-    }
+    presets: ClassVar[dict[str, dict[str, Any]]] = {"tiny": _TINY, "cpu": _CPU, "paper": {}}
 
     allowed_obs_keys: ClassVar[tuple[str, ...]] = _OBS_KEYS
 
