@@ -21,7 +21,7 @@ from equimanip.policies import (
     setting_name,
 )
 from equimanip.policies.components import SchedulerConfig
-from equimanip.policies.equibot import EquiBotConfig, equibot_preset
+from equimanip.policies.equibot import EquiBotConfig
 
 NAMES = policy_names()
 
@@ -56,7 +56,7 @@ def test_nested_overrides_name_only_the_fields_they_change():
         kind="ddpm", num_train_timesteps=100, num_inference_steps=10
     )
     sched = SchedulerConfig(kind="ddim", num_inference_steps=3)
-    assert equibot_preset("paper", scheduler=sched).scheduler == sched
+    assert EquiBotConfig.preset("paper", scheduler=sched).scheduler == sched
     with pytest.raises(ValueError, match="no field"):
         EquiBotConfig.preset("paper", scheduler={"steps": 10})
 

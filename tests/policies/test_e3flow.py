@@ -14,8 +14,6 @@ from equimanip.policies.e3flow import (
     SDPConfig,
     SHConditionalUnet1d,
     SHPointEncoder,
-    e3flow_preset,
-    sdp_preset,
 )
 from equimanip.policies.e3flow.model import ACTION_KEY
 from equimanip.policies.equivariance import policy_equivariance_error, transform_obs
@@ -628,7 +626,7 @@ def test_configs_and_presets():
     with pytest.raises(ValueError, match="point_rgb"):
         E3FlowConfig.tiny(point_dim=6)
     with pytest.raises(ValueError, match="no field"):
-        e3flow_preset("cpu", widths=(1,))
+        E3FlowConfig.preset("cpu", widths=(1,))
     paper, cpu = E3FlowConfig.paper(), E3FlowConfig.cpu()
     assert (paper.horizon, paper.n_action_steps, paper.input_points) == (16, 8, 1024)
     assert (paper.image.image_shape, paper.image.out_dim, paper.flow.num_inference_steps) == (
@@ -637,7 +635,7 @@ def test_configs_and_presets():
         10,
     )
     assert (cpu.n_obs_steps, cpu.horizon, cpu.n_action_steps, cpu.input_points) == (2, 16, 8, 256)
-    sched = sdp_preset("paper").scheduler
+    sched = SDPConfig.preset("paper").scheduler
     assert (sched.kind, sched.num_inference_steps) == ("ddpm", 100)
     assert E3FlowConfig() == paper  # the defaults are the paper's (the trainer's "default")
     with pytest.raises(ValueError, match="encoder_gripper_axes"):

@@ -12,7 +12,6 @@ from equimanip.policies.equibot import (
     EquiBotConfig,
     SIM3Encoder,
     VecConditionalUnet1d,
-    equibot_preset,
 )
 from equimanip.testing import (
     Action,
@@ -483,14 +482,14 @@ def test_unfitted_policy_raises():
 
 
 def test_config_presets_and_invariants():
-    paper = equibot_preset("paper")
+    paper = EquiBotConfig.preset("paper")
     assert paper.widths == (256, 512, 1024) and paper.scheduler.kind == "ddpm"
     assert paper.scheduler.num_inference_steps == 100 and paper.encoder_hidden == 128
-    cpu = equibot_preset("cpu")
+    cpu = EquiBotConfig.preset("cpu")
     assert cpu.scheduler.kind == "ddim" and cpu.scheduler.num_inference_steps == 8
     assert EquiBotConfig.paper() == paper and EquiBotConfig.cpu(horizon=32).horizon == 32
     with pytest.raises(ValueError, match="preset"):
-        equibot_preset("gpu")
+        EquiBotConfig.preset("gpu")
     with pytest.raises(ValueError, match="input_points"):
         EquiBotConfig(input_points=4)
     with pytest.raises(ValueError, match="horizon"):

@@ -19,7 +19,6 @@ re-orthonormalized (use ``rotation_6d_to_matrix``).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -30,7 +29,6 @@ from ..base import Policy, PolicyConfig
 from .diffusion import SchedulerConfig
 from .encoders import ObsEncoderConfig, ObservationEncoder
 from .head import DiffusionHead
-from .image import ImageEncoderConfig
 from .unet1d import UNetConfig
 
 __all__ = ["ChunkDiffusionConfig", "ChunkDiffusionPolicy"]
@@ -69,39 +67,6 @@ class ChunkDiffusionConfig(PolicyConfig):
                 f"{self.horizon=} must be a multiple of {self.unet.time_divisor} "
                 f"(2 ** (len(unet.down_dims) - 1), {self.unet.down_dims=})"
             )
-
-    @classmethod
-    def tiny(cls, **kwargs) -> ChunkDiffusionConfig:
-        """Test sizes: U-Net (16, 32), step embedding 16, small encoders, 4 sampling steps
-        (the family's own encoder and scheduler choices otherwise kept)."""
-        defaults = {f.name: f for f in dataclasses.fields(cls)}
-        sched = dataclasses.replace(defaults["scheduler"].default_factory(), num_inference_steps=4)
-        enc = defaults["encoder"].default_factory()
-        kwargs.setdefault("scheduler", sched)
-        kwargs.setdefault("unet", UNetConfig(down_dims=(16, 32), step_embed_dim=16))
-        kwargs.setdefault(
-            "encoder",
-            dataclasses.replace(
-                enc,
-                point_channels=(16, 32),
-                point_out_dim=16,
-                state_hidden=(16,),
-                state_out_dim=min(enc.state_out_dim, 16),
-                image=ImageEncoderConfig.tiny(),
-            ),
-        )
-        return cls(**kwargs)
-
-    @classmethod
-    def cpu(cls, **kwargs) -> ChunkDiffusionConfig:
-        """The small CPU preset (U-Net 64/128/256; a width-16 ResNet-18 for ``wrist_rgb``)."""
-        kwargs.setdefault("unet", UNetConfig.cpu())
-        defaults = {f.name: f for f in dataclasses.fields(cls)}
-        enc = defaults["encoder"].default_factory()
-        kwargs.setdefault(
-            "encoder", dataclasses.replace(enc, image=ImageEncoderConfig.cpu(out_dim=64))
-        )
-        return cls(**kwargs)
 
 
 class ChunkDiffusionPolicy(Policy):

@@ -2,19 +2,15 @@
 baseline: one SH point encoder and one SH temporal U-Net. See docs/e3flow.md."""
 
 from .config import (
-    PRESETS,
     E3FlowConfig,
     SDPConfig,
     SphericalPolicyConfig,
-    e3flow_preset,
-    sdp_preset,
 )
 from .encoder import SHPointEncoder, pack_sh
 from .model import E3FlowPolicy, SDPPolicy, SphericalPolicy
 from .unet import SHConditionalUnet1d, SHResidualBlock
 
 __all__ = [
-    "PRESETS",
     "E3FlowConfig",
     "E3FlowPolicy",
     "SDPConfig",
@@ -24,7 +20,5 @@ __all__ = [
     "SHResidualBlock",
     "SphericalPolicy",
     "SphericalPolicyConfig",
-    "e3flow_preset",
     "pack_sh",
-    "sdp_preset",
 ]

@@ -27,12 +27,9 @@ from ..components.presets import merge_presets
 __all__ = [
     "ACTIVATIONS",
     "E3FlowConfig",
-    "PRESETS",
     "SDPConfig",
     "SHARED_PRESETS",
     "SphericalPolicyConfig",
-    "e3flow_preset",
-    "sdp_preset",
 ]
 
 ACTIVATIONS = ("gate", "s2")
@@ -300,14 +297,3 @@ class SDPConfig(SphericalPolicyConfig):
 
 
 # the old names (the e3flow package exports them)
-PRESETS = SHARED_PRESETS
-
-
-def e3flow_preset(preset: str = "cpu", **overrides: Any) -> E3FlowConfig:
-    """``E3FlowConfig.preset(preset, **overrides)``."""
-    return E3FlowConfig.preset(preset, **overrides)
-
-
-def sdp_preset(preset: str = "cpu", **overrides: Any) -> SDPConfig:
-    """``SDPConfig.preset(preset, **overrides)``."""
-    return SDPConfig.preset(preset, **overrides)

@@ -1,7 +1,7 @@
 """EquAct: multi-task, language-conditioned SE(3)/SIM(3)-equivariant keyframe policy (ICLR 2026).
 See docs/equact.md."""
 
-from .config import GRID_FRAMES, PRESETS, EquActConfig, equact_preset
+from .config import GRID_FRAMES, EquActConfig
 from .embed import Scene, SceneEmbedding, crop_and_sample
 from .eptu import EPTU
 from .fields import RotationField, TranslationField, lattice
@@ -10,7 +10,6 @@ from .model import EquActPolicy
 __all__ = [
     "EPTU",
     "GRID_FRAMES",
-    "PRESETS",
     "EquActConfig",
     "EquActPolicy",
     "RotationField",
@@ -18,6 +17,5 @@ __all__ = [
     "SceneEmbedding",
     "TranslationField",
     "crop_and_sample",
-    "equact_preset",
     "lattice",
 ]

@@ -11,7 +11,7 @@ from ...reps import healpix_so3_grid_size
 from .._validate import check_bool, check_choice, check_int, check_number
 from ..components.keyframe_config import KeyframeConfig
 
-__all__ = ["EquActConfig", "GRID_FRAMES", "PRESETS", "equact_preset"]
+__all__ = ["EquActConfig", "GRID_FRAMES"]
 
 GRID_FRAMES = ("gripper", "world")
 TRANS_LABELS = ("nearest", "soft")
@@ -283,9 +283,3 @@ class EquActConfig(KeyframeConfig):
 
 
 # the old names (the equact package exports them)
-PRESETS = EquActConfig.presets
-
-
-def equact_preset(preset: str = "cpu", **overrides: Any) -> EquActConfig:
-    """``EquActConfig.preset(preset, **overrides)``."""
-    return EquActConfig.preset(preset, **overrides)

@@ -20,7 +20,7 @@ from ..components import SchedulerConfig
 from .encoder import GROUPS, POOLINGS
 from .unet import default_scalar_widths
 
-__all__ = ["EquiBotConfig", "PRESETS", "equibot_preset"]
+__all__ = ["EquiBotConfig"]
 
 _OBS_KEYS = ("point_cloud", "agent_pos", "gravity", "point_rgb")
 
@@ -166,9 +166,3 @@ class EquiBotConfig(PolicyConfig):
 
 
 # the old names (the equibot package exports them)
-PRESETS = EquiBotConfig.presets
-
-
-def equibot_preset(preset: str = "cpu", **overrides: Any) -> EquiBotConfig:
-    """``EquiBotConfig.preset(preset, **overrides)``."""
-    return EquiBotConfig.preset(preset, **overrides)
