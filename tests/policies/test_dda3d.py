@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_equact import _store as equact_store
 
-from equimanip.data import ReplayStore
-from equimanip.data.synthetic import make_synthetic_episodes
 from equimanip.geometry import Sim3
 from equimanip.policies import KeyframeController, load_policy, make_policy, save_policy
 from equimanip.policies.dda3d import DDA3DConfig, RotaryCode3D
@@ -17,16 +16,8 @@ from equimanip.testing import random_group_elements
 from equimanip.testing._types import Action
 
 KEYS = ("point_cloud", "agent_pos", "point_rgb")
-INSTRUCTIONS = ("lift the box", "pick up the red box")
-
-
-def _store(n_episodes=4, n_points=40, seed=0) -> ReplayStore:
-    eps, meta = make_synthetic_episodes(n_episodes, 20, n_points, rgb=True, seed=seed)
-    for e in eps:
-        e["point_rgb"] = e["point_cloud"][..., 3:].copy()
-        e["point_cloud"] = e["point_cloud"][..., :3].copy()
-    meta["instructions"] = [INSTRUCTIONS[i % 2] for i in range(n_episodes)]
-    return ReplayStore.from_episodes(eps, meta)
+# the synthetic keyframe store EquAct's tests use: colours as point_rgb, two instructions
+_store = equact_store
 
 
 def _tiny(**kw) -> DDA3DConfig:
