@@ -17,7 +17,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-from .policies import _store, build
+from .policies import fitted
 
 __all__ = ["FAMILIES", "device_rows"]
 
@@ -61,13 +61,8 @@ def device_rows(
     for label, name in FAMILIES:
         if only and only not in label:
             continue
-        torch.manual_seed(0)
-        policy = build(name, preset, {})
-        n = max(1024, getattr(policy.config, "n_points", 0))
-        if n not in stores:
-            stores[n] = _store(n)
-        policy.fit_normalizer(stores[n])
-        dataset = policy.make_dataset(stores[n])
+        policy, store = fitted(name, preset, {}, 1024, stores)
+        dataset = policy.make_dataset(store)
         policy = policy.to(dev).train()
         opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
         gen = torch.Generator().manual_seed(0)

@@ -59,6 +59,21 @@ def build(name: str, preset: str, scheduler: dict):
     return make_policy(cfg).eval()
 
 
+def fitted(
+    name: str, preset: str, scheduler: dict, n_points: int, stores: dict[int, ReplayStore]
+) -> tuple[object, ReplayStore]:
+    """:func:`build`'s policy (seed 0) fitted on a synthetic store of at least ``n_points``
+    per cloud (more if the policy samples more: EquAct's paper size, 2048), built once per size
+    in ``stores``."""
+    torch.manual_seed(0)
+    policy = build(name, preset, scheduler)
+    n = max(n_points, getattr(policy.config, "n_points", 0))
+    if n not in stores:
+        stores[n] = _store(n)
+    policy.fit_normalizer(stores[n])
+    return policy, stores[n]
+
+
 def time_policies(repeats: int = 5, n_points: int = 1024, only: str | None = None) -> list[dict]:
     """One row ``{policy, points, params_M, ms_per_chunk}`` per entry of ``ROWS`` whose label
     contains ``only``: the median over ``repeats`` calls of ``predict_action`` (b = 1, after a
@@ -68,14 +83,8 @@ def time_policies(repeats: int = 5, n_points: int = 1024, only: str | None = Non
     for label, name, preset, sched in ROWS:
         if only and only not in label:
             continue
-        torch.manual_seed(0)
-        policy = build(name, preset, sched)
-        # a policy that samples a fixed number of points (EquAct's paper size: 2048) gets them
-        n = max(n_points, getattr(policy.config, "n_points", 0))
-        if n not in stores:
-            stores[n] = _store(n)
-        store = stores[n]
-        policy.fit_normalizer(store)
+        policy, store = fitted(name, preset, sched, n_points, stores)
+        n = store["point_cloud"].shape[1]
         batch = policy.make_dataset(store).get_batch([0])
         obs = {k: v for k, v in batch.items() if k.startswith("obs/")}
         gen = torch.Generator().manual_seed(0)
